@@ -1,0 +1,1 @@
+"""The ``activegeo`` command line: one module per command group."""

@@ -1,0 +1,1 @@
+"""Boxes, viewpoints and cameras: the one geometric convention everything else uses."""

@@ -1,0 +1,1 @@
+"""Small shared helpers: atomic files, safe loading, user-facing errors, seeding."""
