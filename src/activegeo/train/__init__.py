@@ -1,0 +1,1 @@
+"""Trainers: localizer (single-view base, multi-view adaptation), oracle, SFT, GRPO."""

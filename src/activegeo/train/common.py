@@ -1,0 +1,202 @@
+"""What every trainer shares: distributed setup, schedules, training-state checkpoints,
+logging and the non-finite-loss guard.
+
+Trainers run unchanged as plain ``python`` and under ``torchrun --nproc_per_node=N``
+(DDP; gloo on CPU, nccl on GPU); rank 0 logs and saves.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import random
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+
+from activegeo.utils.errors import UserError
+from activegeo.utils.io import atomic_path, atomic_write_json, read_json
+
+STATE_FILE = "train_state.pt"
+CONFIG_FILE = "config.json"
+
+
+@dataclass
+class DistContext:
+    """Where this process sits in a (possibly single-process) job."""
+
+    rank: int = 0
+    world_size: int = 1
+    device: torch.device = dataclasses.field(default_factory=lambda: torch.device("cpu"))
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+    @property
+    def distributed(self) -> bool:
+        return self.world_size > 1
+
+    def all_reduce_mean(self, value: torch.Tensor) -> torch.Tensor:
+        if not self.distributed:
+            return value
+        value = value.detach().clone()
+        dist.all_reduce(value, op=dist.ReduceOp.SUM)
+        return value / self.world_size
+
+    def barrier(self) -> None:
+        if self.distributed:
+            dist.barrier()
+
+    def wrap(self, module: torch.nn.Module) -> torch.nn.Module:
+        """DDP-wrap a trainable module when distributed; the plain module otherwise."""
+        if not self.distributed:
+            return module
+        ids = [self.device.index] if self.device.type == "cuda" else None
+        return torch.nn.parallel.DistributedDataParallel(module, device_ids=ids)
+
+
+def init_distributed(device: str = "auto") -> DistContext:
+    """Initialise from torchrun's environment variables; single process when absent."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    use_cuda = torch.cuda.is_available() and device in ("auto", "cuda")
+    dev = torch.device("cuda", local) if use_cuda else torch.device("cpu")
+    if use_cuda:
+        torch.cuda.set_device(dev)
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if use_cuda else "gloo")
+    return DistContext(rank=rank, world_size=world, device=dev)
+
+
+def shutdown_distributed() -> None:
+    if dist.is_initialized():
+        dist.destroy_process_group()
+
+
+def unwrap(module: torch.nn.Module) -> torch.nn.Module:
+    return module.module if hasattr(module, "module") else module
+
+
+def warmup_cosine(optimizer: torch.optim.Optimizer, warmup: int, total: int, min_ratio: float = 0.05):
+    """Linear warm-up for ``warmup`` steps, then cosine decay to ``min_ratio`` x lr at ``total``."""
+
+    def factor(step: int) -> float:
+        if step < warmup:
+            return (step + 1) / max(1, warmup)
+        progress = min(1.0, (step - warmup) / max(1, total - warmup))
+        return min_ratio + (1 - min_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
+
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
+
+
+def rng_state() -> dict[str, Any]:
+    """Python, NumPy and torch RNG states in a form ``torch.load(weights_only=True)`` accepts."""
+    np_state = np.random.get_state()
+    return {
+        "python": json.dumps(random.getstate()),
+        "numpy": {"keys": torch.from_numpy(np_state[1].astype(np.int64)), "pos": int(np_state[2]),
+                  "gauss": [int(np_state[3]), float(np_state[4])]},
+        "torch": torch.get_rng_state(),
+    }
+
+
+def set_rng_state(state: dict[str, Any]) -> None:
+    py = json.loads(state["python"])
+    random.setstate((py[0], tuple(py[1]), py[2]))
+    np_s = state["numpy"]
+    np.random.set_state(("MT19937", np_s["keys"].numpy().astype(np.uint32), np_s["pos"],
+                         np_s["gauss"][0], np_s["gauss"][1]))
+    torch.set_rng_state(state["torch"])
+
+
+def save_training_state(run_dir: Path, step: int, optimizer, scheduler, extra: dict | None = None) -> None:
+    """Optimizer, scheduler, RNG and step, atomically (weights are saved separately as safetensors)."""
+    payload = {"step": step, "optimizer": optimizer.state_dict(), "rng": rng_state(),
+               "scheduler": scheduler.state_dict() if scheduler is not None else None,
+               "extra": extra or {}}
+    with atomic_path(Path(run_dir) / STATE_FILE) as tmp:
+        torch.save(payload, tmp)
+
+
+def load_training_state(run_dir: Path, optimizer, scheduler) -> tuple[int, dict]:
+    """Restore what :func:`save_training_state` wrote; returns (step, extra)."""
+    path = Path(run_dir) / STATE_FILE
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+        optimizer.load_state_dict(payload["optimizer"])
+        if scheduler is not None and payload["scheduler"] is not None:
+            scheduler.load_state_dict(payload["scheduler"])
+    except FileNotFoundError:
+        raise UserError("no training state to resume from", path) from None
+    except Exception as exc:  # truncated or foreign file: one line, not a traceback
+        raise UserError(f"cannot read training state ({type(exc).__name__}: {exc})", path) from None
+    set_rng_state(payload["rng"])
+    return int(payload["step"]), payload["extra"]
+
+
+def save_config(run_dir: Path, config: Any) -> None:
+    """The resolved config as JSON beside every checkpoint and result."""
+    obj = dataclasses.asdict(config) if dataclasses.is_dataclass(config) else dict(config)
+    atomic_write_json(Path(run_dir) / CONFIG_FILE, _jsonable(obj))
+
+
+def load_config(run_dir: Path) -> dict:
+    return read_json(Path(run_dir) / CONFIG_FILE)
+
+
+def _jsonable(obj):
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
+def check_finite(loss: torch.Tensor, step: int, run_dir: Path) -> None:
+    """Stop training on a NaN/inf loss, naming the step; the last good checkpoint stays."""
+    if not torch.isfinite(loss).all():
+        raise UserError(f"loss became {loss.item()} at step {step}; training stopped, "
+                        f"the last good checkpoint is kept", run_dir)
+
+
+class ScalarLogger:
+    """Namespaced scalars (``losses/...``, ``charts/...``) to TensorBoard and a JSONL file.
+
+    Only rank 0 writes.  TensorBoard is optional at run time: without it, JSONL only.
+    """
+
+    def __init__(self, run_dir: Path, enabled: bool = True):
+        self.enabled = enabled
+        self.path = Path(run_dir) / "log.jsonl"
+        self.tb = None
+        if enabled:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+
+                self.tb = SummaryWriter(str(Path(run_dir) / "tb"))
+            except ImportError:
+                self.tb = None
+
+    def log(self, step: int, scalars: dict[str, float]) -> None:
+        if not self.enabled:
+            return
+        row = {"step": step, **{k: float(v) for k, v in scalars.items()}}
+        with open(self.path, "a", encoding="utf-8") as f:  # append-only log; not read back
+            f.write(json.dumps(row) + "\n")
+        if self.tb is not None:
+            for k, v in scalars.items():
+                self.tb.add_scalar(k, float(v), step)
+
+    def close(self) -> None:
+        if self.tb is not None:
+            self.tb.close()
