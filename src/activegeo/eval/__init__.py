@@ -1,0 +1,1 @@
+"""Evaluation: metrics and the policy x split x prompt runner."""

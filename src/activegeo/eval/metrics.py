@@ -1,0 +1,49 @@
+"""The paper's metrics (SPEC §10): mIoU, Acc@tau, Avg. Views."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+ACC_THRESHOLDS = (0.25, 0.50)
+
+
+def summarize(final_ious: Sequence[float], num_views: Sequence[int]) -> dict[str, float]:
+    """Aggregate per-episode final IoUs and observation counts (initial view included).
+
+    Returns ``episodes``, ``miou``, ``acc25``, ``acc50``, ``avg_views`` and the standard
+    error of the mIoU (``miou_se``) so tables can say how far apart two rows must be.
+    """
+    ious = np.asarray(final_ious, dtype=np.float64)
+    views = np.asarray(num_views, dtype=np.float64)
+    if ious.size == 0:
+        raise ValueError("no episodes to summarize")
+    if ious.shape != views.shape:
+        raise ValueError(f"{ious.size} IoUs but {views.size} view counts")
+    out = {
+        "episodes": int(ious.size),
+        "miou": float(ious.mean()),
+        "miou_se": float(ious.std(ddof=1) / np.sqrt(ious.size)) if ious.size > 1 else 0.0,
+        "avg_views": float(views.mean()),
+    }
+    for tau in ACC_THRESHOLDS:
+        out[f"acc{round(tau * 100)}"] = float((ious >= tau).mean())
+    return out
+
+
+def view_histograms(view_sequences: Sequence[Sequence[int]], num_views: int, max_steps: int = 7):
+    """Per step s = 2..max_steps, the share of episodes that chose each viewpoint there.
+
+    Returns ``{step: [share of view 1, ..., share of view M]}`` (shares of the episodes
+    that took a step s; steps nobody reached are left out).
+    """
+    hist: dict[int, list[float]] = {}
+    for step in range(2, max_steps + 1):
+        counts = np.zeros(num_views, dtype=np.float64)
+        for seq in view_sequences:
+            if len(seq) >= step:
+                counts[seq[step - 1] - 1] += 1
+        if counts.sum() > 0:
+            hist[step] = (counts / counts.sum()).tolist()
+    return hist
