@@ -1,0 +1,191 @@
+"""The action policy (SPEC §6): a stop head and a view head over M viewpoints.
+
+Inputs, and nothing else: the detached localization state (``Localizer.state_embedding``,
+(B, D_state)) and the observation history, a binary observed/unseen status per viewpoint
+(B, M).  The history goes through a learned embedding that can be switched off for the
+paper's ablation; the observed mask still masks the view head either way.  Observed and
+unavailable viewpoints get -inf view logits; nothing is masked by visibility.
+
+Actions are ``0 = Stop`` and ``v = 1..M`` = continue to viewpoint v.  The joint
+log-probability of an action is ``log p_stop`` for Stop and
+``log(1 - p_stop) + log pi_view(v)`` for Continue to v.  :meth:`ActionPolicy.evaluate` both
+samples/picks actions and re-scores stored ones; rollouts, SFT, GRPO and evaluation all go
+through it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import NamedTuple
+
+import torch
+import torch.nn.functional as F
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from activegeo.utils.errors import UserError
+from activegeo.utils.io import atomic_path, atomic_write_json, read_json
+
+WEIGHTS_FILE = "policy.safetensors"
+CONFIG_FILE = "policy.json"
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    state_dim: int
+    """D_state of the localizer's state embedding."""
+    num_views: int = 54
+    hidden: int = 256
+    history_dim: int = 64
+    layers: int = 2
+    """Hidden layers of the shared trunk."""
+    use_history: bool = True
+    """False = the paper's "w/o observation-history embedding" ablation (mask still applies)."""
+
+
+class PolicyOutput(NamedTuple):
+    actions: torch.Tensor
+    """(B,) long, 0 = Stop, v = viewpoint id."""
+    log_prob: torch.Tensor
+    """(B,) joint log-probability of ``actions``."""
+    entropy: torch.Tensor
+    """(B,) entropy of the joint distribution over the M + 1 actions."""
+    stop_logit: torch.Tensor
+    """(B,) Bernoulli logit of Stop."""
+    view_logits: torch.Tensor
+    """(B, M) view logits, -inf where observed or unavailable."""
+
+
+class ActionPolicy(nn.Module):
+    """MLP trunk over [LayerNorm(state), history embedding] with a stop and a view head."""
+
+    def __init__(self, cfg: PolicyConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.state_norm = nn.LayerNorm(cfg.state_dim)
+        in_dim = cfg.state_dim
+        if cfg.use_history:
+            self.history = nn.Sequential(nn.Linear(cfg.num_views, cfg.history_dim), nn.GELU())
+            in_dim += cfg.history_dim
+        trunk: list[nn.Module] = []
+        for _ in range(cfg.layers):
+            trunk += [nn.Linear(in_dim, cfg.hidden), nn.GELU()]
+            in_dim = cfg.hidden
+        self.trunk = nn.Sequential(*trunk)
+        self.stop_head = nn.Linear(in_dim, 1)
+        self.view_head = nn.Linear(in_dim, cfg.num_views)
+
+    def logits(
+        self, state: torch.Tensor, observed: torch.Tensor, available: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """state (B, D_state), observed/available (B, M) bool -> stop logit (B,), masked view
+        logits (B, M) with -inf on observed or unavailable views."""
+        x = self.state_norm(state.detach())
+        if self.cfg.use_history:
+            x = torch.cat([x, self.history(observed.to(x.dtype))], dim=-1)
+        h = self.trunk(x)
+        selectable = available & ~observed
+        view = self.view_head(h).masked_fill(~selectable, float("-inf"))
+        return self.stop_head(h).squeeze(-1), view
+
+    def joint_log_probs(
+        self, state: torch.Tensor, observed: torch.Tensor, available: torch.Tensor
+    ) -> torch.Tensor:
+        """(B, M+1) joint log-probabilities of [Stop, view 1..M]; -inf on masked views.
+
+        A row with no selectable view puts all mass on Stop.
+        """
+        stop_logit, view = self.logits(state, observed, available)
+        return _joint(stop_logit, view)
+
+    def evaluate(
+        self,
+        state: torch.Tensor,
+        observed: torch.Tensor,
+        available: torch.Tensor,
+        actions: torch.Tensor | None = None,
+        greedy: bool = False,
+        generator: torch.Generator | None = None,
+    ) -> PolicyOutput:
+        """Pick actions (``actions=None``) or re-score the given ``actions`` (B,) long.
+
+        Picking is greedy (our rule: Stop if p_stop >= 0.5, else the best unseen view) or
+        sampled from the joint distribution with ``generator``.
+        """
+        stop_logit, view = self.logits(state, observed, available)
+        logp = _joint(stop_logit, view)
+        if actions is None:
+            if greedy:
+                best = view.argmax(-1) + 1
+                no_view = torch.isinf(view).all(-1)
+                stop = (stop_logit >= 0) | no_view  # sigmoid(logit) >= 0.5
+                actions = torch.where(stop, torch.zeros_like(best), best)
+            else:
+                actions = torch.multinomial(logp.detach().exp(), 1, generator=generator).squeeze(-1)
+        actions = actions.long()
+        chosen = logp.gather(1, actions[:, None]).squeeze(1)
+        p = logp.exp()
+        entropy = -(p * torch.where(p > 0, logp, torch.zeros_like(logp))).sum(-1)
+        return PolicyOutput(actions, chosen, entropy, stop_logit, view)
+
+    # --- persistence -------------------------------------------------------------------
+    def save(self, folder: str | Path) -> None:
+        """Write ``policy.safetensors`` + ``policy.json`` (the config) into ``folder``."""
+        folder = Path(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        with atomic_path(folder / WEIGHTS_FILE) as tmp:
+            save_file({k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}, tmp)
+        atomic_write_json(folder / CONFIG_FILE, {"format": "activegeo-policy", "config": asdict(self.cfg)})
+
+    @classmethod
+    def load(cls, folder: str | Path, map_location: str | torch.device = "cpu") -> ActionPolicy:
+        folder = Path(folder)
+        meta = read_json(folder / CONFIG_FILE)
+        if not isinstance(meta, dict) or meta.get("format") != "activegeo-policy":
+            raise UserError("not an ActiveGeo policy config", folder / CONFIG_FILE)
+        try:
+            cfg = PolicyConfig(**meta["config"])
+        except (KeyError, TypeError) as exc:
+            raise UserError(f"bad policy config ({exc})", folder / CONFIG_FILE) from None
+        weights = folder / WEIGHTS_FILE
+        if not weights.is_file():
+            raise UserError("file is missing", weights)
+        policy = cls(cfg)
+        try:
+            policy.load_state_dict(load_file(str(weights), device=str(map_location)))
+        except (RuntimeError, OSError) as exc:
+            raise UserError(f"weights do not match the config ({exc})", weights) from None
+        return policy
+
+
+def _joint(stop_logit: torch.Tensor, view: torch.Tensor) -> torch.Tensor:
+    no_view = torch.isinf(view).all(-1, keepdim=True)
+    # a row with nothing selectable: finite dummy logits, then all mass on Stop
+    view_logp = F.log_softmax(torch.where(no_view, torch.zeros_like(view), view), dim=-1)
+    view_logp = view_logp.masked_fill(torch.isinf(view), float("-inf"))
+    log_stop = F.logsigmoid(stop_logit)[:, None]
+    log_cont = F.logsigmoid(-stop_logit)[:, None] + view_logp
+    log_stop = torch.where(no_view, torch.zeros_like(log_stop), log_stop)
+    return torch.cat([log_stop, log_cont], dim=-1)
+
+
+def sft_loss(
+    policy: ActionPolicy,
+    state: torch.Tensor,
+    observed: torch.Tensor,
+    available: torch.Tensor,
+    actions: torch.Tensor,
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """L_SFT = BCE(stop) + CE(view) over oracle decisions (SPEC §8).
+
+    ``actions`` (B,) long oracle labels (0 = Stop).  BCE averages over all decisions, CE over
+    the Continue ones, with observed and unavailable views masked.
+    """
+    stop_logit, view = policy.logits(state, observed, available)
+    stop_target = (actions == 0).to(stop_logit.dtype)
+    bce = F.binary_cross_entropy_with_logits(stop_logit, stop_target)
+    cont = actions > 0
+    # a batch of only Stop labels has no view term (zero, but still part of the graph)
+    ce = F.cross_entropy(view[cont], actions[cont] - 1) if cont.any() else stop_logit.sum() * 0
+    return bce + ce, {"bce": float(bce.detach()), "ce": float(ce.detach())}

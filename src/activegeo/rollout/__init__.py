@@ -1,0 +1,1 @@
+"""Episodes: the engine that steps them, the policies that drive it, and rewards."""

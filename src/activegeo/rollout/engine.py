@@ -1,0 +1,388 @@
+"""THE episode engine: one loop over episode steps for the oracle, GRPO rollouts,
+evaluation, the Gym env and the agent.
+
+An episode starts with Q = Attn_init(prompt, initial view) and a decoded box; then, while it
+is live, the policy sees a :class:`StepContext` and answers 0 (Stop) or a viewpoint id;
+Continue runs Attn_mv with that view's cached tokens and decodes again.  At most
+``max_obs = 7`` observations, the initial one included: a decision after each of the first
+6, none after the 7th (stop reason ``"limit"``); an episode with no unseen available view
+left ends without a decision (``"no_views_left"``).  A batch of episodes steps together and
+only live rows are computed, so ``batch_size=1`` is the one-episode-at-a-time mode on the
+same code path.
+
+What a policy may see: the detached state embedding, the observed and available masks, the
+step index, the current boxes, and its own bookkeeping (episode ids, views taken).  Ground
+truth and the ``lookahead`` of candidate views live in :class:`Privileged`, handed only to
+policies that declare ``privileged = True`` (the oracle, a reference, never a method).
+
+Boxes in records and contexts are xyxy **satellite pixels**; IoU and the centre distance rho
+(normalized by the satellite diagonal) come from :mod:`activegeo.geometry.boxes`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import NamedTuple, Protocol
+
+import numpy as np
+import torch
+
+from activegeo.geometry import boxes as bx
+from activegeo.models.localizer import top_box
+
+MAX_OBSERVATIONS = 7
+STOP = 0
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    """What the engine needs of one episode; the prompt travels separately (a PromptBatch row)."""
+
+    episode: int
+    scene: str
+    initial_view: int
+    """Viewpoint id 1..M of the prompted view."""
+    gt_box: tuple[float, float, float, float] | None = None
+    """Target box on the satellite, xyxy pixels; None when unknown (agent use)."""
+
+
+class Decision(NamedTuple):
+    """What ``policy.decide`` may return instead of a bare action tensor."""
+
+    actions: torch.Tensor
+    """(R,) long, 0 = Stop, v = viewpoint id."""
+    log_prob: torch.Tensor | None = None
+    """(R,) joint log-probability of each action (learned policies), kept in the records."""
+
+
+@dataclass
+class Privileged:
+    """Ground-truth access for reference policies only (the oracle)."""
+
+    gt_boxes: torch.Tensor
+    """(R, 4) xyxy satellite pixels."""
+    ious: torch.Tensor
+    """(R,) IoU of the current box."""
+    lookahead: Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+    """``lookahead(candidates (R, K) long view ids, valid (R, K) bool) -> (R, K) IoU`` after
+    adding each candidate view to the current history (NaN where not valid)."""
+
+
+@dataclass
+class StepContext:
+    """The decision inputs of R live episodes."""
+
+    state: torch.Tensor
+    """(R, D_state) detached localizer state embedding."""
+    observed: torch.Tensor
+    """(R, M) bool, True = already observed."""
+    available: torch.Tensor
+    """(R, M) bool, True = the viewpoint exists for this scene."""
+    step: torch.Tensor
+    """(R,) long, observations so far (1 after the initial view)."""
+    boxes: torch.Tensor
+    """(R, 4) current prediction, xyxy satellite pixels."""
+    scores: torch.Tensor
+    """(R,) score of the current prediction."""
+    episodes: list[EpisodeSpec]
+    history: list[list[int]]
+    """Viewpoint ids observed so far, in order, per row."""
+    privileged: Privileged | None = None
+
+
+class Policy(Protocol):
+    def decide(self, ctx: StepContext) -> torch.Tensor | Decision: ...
+
+
+@dataclass
+class DecisionRecord:
+    """One decision, as SFT / GRPO need it."""
+
+    step: int
+    state: torch.Tensor
+    """(D_state,) float, on CPU."""
+    observed: torch.Tensor
+    """(M,) bool."""
+    available: torch.Tensor
+    """(M,) bool."""
+    action: int
+    log_prob: float | None
+
+
+@dataclass
+class EpisodeRecord:
+    episode: int
+    scene: str
+    views: list[int] = field(default_factory=list)
+    boxes: list[list[float]] = field(default_factory=list)
+    """Prediction after every observation, xyxy satellite pixels."""
+    scores: list[float] = field(default_factory=list)
+    ious: list[float] = field(default_factory=list)
+    """IoU after every observation (empty when the ground truth is unknown)."""
+    rhos: list[float] = field(default_factory=list)
+    """Centre distance / satellite diagonal after every observation (empty without GT)."""
+    stop_reason: str = ""
+    """"policy", "limit" or "no_views_left"."""
+    decisions: list[DecisionRecord] = field(default_factory=list)
+
+    @property
+    def num_views(self) -> int:
+        return len(self.views)
+
+    @property
+    def final_box(self) -> list[float]:
+        return self.boxes[-1]
+
+    @property
+    def final_iou(self) -> float:
+        return self.ious[-1]
+
+    def to_json(self) -> dict:
+        """A JSON-able per-episode row (no tensors)."""
+        row = {k: v for k, v in dataclasses.asdict(self).items() if k != "decisions"}
+        row["final_box"] = self.final_box
+        row["num_views"] = self.num_views
+        row["actions"] = [d.action for d in self.decisions]
+        if self.ious:
+            row["final_iou"] = self.final_iou
+        return row
+
+
+def summarize(records: Sequence[EpisodeRecord]) -> dict[str, float]:
+    """SPEC §10 metrics of final predictions: episodes, miou, acc25, acc50, avg_views."""
+    ious = np.array([r.final_iou for r in records], dtype=np.float64)
+    views = np.array([r.num_views for r in records], dtype=np.float64)
+    return {
+        "episodes": len(records),
+        "miou": float(ious.mean()),
+        "acc25": float((ious >= 0.25).mean()),
+        "acc50": float((ious >= 0.50).mean()),
+        "avg_views": float(views.mean()),
+    }
+
+
+class EpisodeBatch:
+    """Live state of a batch of B episodes (rows), stepped together.
+
+    ``prompt_tokens`` (B, P, d) and ``prompt_pad`` (B, P) come from ``loc.encode_prompt``;
+    ``cache.get(scene)`` gives the frozen features.  Everything runs under ``no_grad``: the
+    localizer is frozen whenever the engine runs.
+    """
+
+    def __init__(
+        self,
+        localizer,
+        cache,
+        episodes: Sequence[EpisodeSpec],
+        prompt_tokens: torch.Tensor,
+        prompt_pad: torch.Tensor,
+        sat_px: int,
+        max_obs: int = MAX_OBSERVATIONS,
+        lookahead_chunk: int = 2048,
+    ):
+        self.loc = localizer
+        self.episodes = list(episodes)
+        self.sat_px = sat_px
+        self.max_obs = max_obs
+        self.lookahead_chunk = lookahead_chunk
+        self.diag = sat_px * math.sqrt(2.0)
+        scenes = sorted({e.scene for e in self.episodes})
+        feats = [cache.get(s) for s in scenes]
+        index = {s: i for i, s in enumerate(scenes)}
+        self.scene_idx = torch.tensor([index[e.scene] for e in self.episodes], dtype=torch.long)
+        self.sat = torch.stack([f.sat for f in feats])  # (S, Ns, d)
+        self.views = [f.views for f in feats]  # S x (M, N, d)
+        dev = self.sat.device
+        self.scene_idx = self.scene_idx.to(dev)
+        self.available = torch.stack([f.available.bool() for f in feats]).to(dev)[self.scene_idx]
+        B, M = len(self.episodes), self.available.shape[1]
+        self.num_views = M
+        self.pad = prompt_pad.to(dev)
+        self.observed = torch.zeros(B, M, dtype=torch.bool, device=dev)
+        self.n_obs = torch.zeros(B, dtype=torch.long, device=dev)
+        self.live = torch.ones(B, dtype=torch.bool, device=dev)
+        self.has_gt = all(e.gt_box is not None for e in self.episodes)
+        self.gt = (
+            torch.tensor([e.gt_box for e in self.episodes], dtype=torch.float64, device=dev)
+            if self.has_gt
+            else None
+        )
+        self.records = [EpisodeRecord(e.episode, e.scene) for e in self.episodes]
+        for e in self.episodes:
+            if not 1 <= e.initial_view <= M:
+                raise ValueError(f"episode {e.episode}: initial view {e.initial_view} outside 1..{M}")
+        rows = torch.arange(B, device=dev)
+        init = torch.tensor([e.initial_view for e in self.episodes], dtype=torch.long, device=dev)
+        with torch.no_grad():
+            self.Q = localizer.init_query(prompt_tokens.to(dev), self.pad, self._view_tokens(rows, init))
+            self.state = torch.empty(0)
+            self.boxes = torch.zeros(B, 4, dtype=torch.float64, device=dev)
+            self.scores = torch.zeros(B, device=dev)
+            self._decode(rows, init, first=True)
+
+    # --- internals -----------------------------------------------------------------------
+    def _view_tokens(self, rows: torch.Tensor, view_ids: torch.Tensor) -> torch.Tensor:
+        """(R,) rows, (R,) view ids -> (R, N, d) cached tokens of those views."""
+        return torch.stack(
+            [self.views[s][v - 1] for s, v in zip(self.scene_idx[rows].tolist(), view_ids.tolist(), strict=True)]
+        )
+
+    def _boxes_px(self, out: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        box, score = top_box(out)
+        xyxy = bx.denormalize(bx.cxcywh_to_xyxy(box.double()), self.sat_px, self.sat_px)
+        return xyxy, score
+
+    def _decode(self, rows: torch.Tensor, view_ids: torch.Tensor, first: bool = False) -> None:
+        out = self.loc.decode(self.Q[rows], self.pad[rows], self.sat[self.scene_idx[rows]])
+        xyxy, score = self._boxes_px(out)
+        state = self.loc.state_embedding(self.Q[rows], self.pad[rows], out).detach()
+        if first:
+            self.state = torch.zeros(len(self.episodes), state.shape[1], dtype=state.dtype, device=state.device)
+        self.state[rows] = state
+        self.boxes[rows] = xyxy
+        self.scores[rows] = score.to(self.scores.dtype)
+        self.observed[rows, view_ids - 1] = True
+        self.n_obs[rows] += 1
+        if self.has_gt:
+            u = bx.iou(xyxy, self.gt[rows])
+            rho = bx.centre_distance(xyxy, self.gt[rows]) / self.diag
+        for j, r in enumerate(rows.tolist()):
+            rec = self.records[r]
+            rec.views.append(int(view_ids[j]))
+            rec.boxes.append([float(x) for x in xyxy[j]])
+            rec.scores.append(float(score[j]))
+            if self.has_gt:
+                rec.ious.append(float(u[j]))
+                rec.rhos.append(float(rho[j]))
+
+    def _lookahead(self, rows: torch.Tensor, candidates: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        result = torch.full(candidates.shape, float("nan"), dtype=torch.float64, device=candidates.device)
+        pairs = valid.nonzero()
+        with torch.no_grad():
+            for lo in range(0, len(pairs), self.lookahead_chunk):
+                p = pairs[lo : lo + self.lookahead_chunk]
+                r = rows[p[:, 0]]
+                v = candidates[p[:, 0], p[:, 1]]
+                q = self.loc.update_query(self.Q[r], self.pad[r], self._view_tokens(r, v))
+                xyxy, _ = self._boxes_px(self.loc.decode(q, self.pad[r], self.sat[self.scene_idx[r]]))
+                result[p[:, 0], p[:, 1]] = bx.iou(xyxy, self.gt[r])
+        return result
+
+    # --- the step API ----------------------------------------------------------------------
+    def observe(self, rows: torch.Tensor, view_ids: torch.Tensor) -> None:
+        """Add view ``view_ids`` (R,) to the history of ``rows`` (R,) and decode."""
+        if len(rows) == 0:
+            return
+        with torch.no_grad():
+            self.Q[rows] = self.loc.update_query(self.Q[rows], self.pad[rows], self._view_tokens(rows, view_ids))
+            self._decode(rows, view_ids)
+
+    def settle(self) -> torch.Tensor:
+        """End live episodes that cannot decide (limit reached, nothing left to observe);
+        return the rows (R,) long that await a decision."""
+        selectable = (self.available & ~self.observed).any(1)
+        for reason, ends in (("limit", self.n_obs >= self.max_obs), ("no_views_left", ~selectable)):
+            for r in (self.live & ends).nonzero().flatten().tolist():
+                self.records[r].stop_reason = reason
+                self.live[r] = False
+        return self.live.nonzero().flatten()
+
+    def context(self, rows: torch.Tensor, privileged: bool = False) -> StepContext:
+        ctx = StepContext(
+            state=self.state[rows],
+            observed=self.observed[rows],
+            available=self.available[rows],
+            step=self.n_obs[rows],
+            boxes=self.boxes[rows],
+            scores=self.scores[rows],
+            episodes=[self.episodes[r] for r in rows.tolist()],
+            history=[list(self.records[r].views) for r in rows.tolist()],
+        )
+        if privileged:
+            if not self.has_gt:
+                raise ValueError("a privileged policy needs ground-truth boxes for every episode")
+            ctx.privileged = Privileged(
+                gt_boxes=self.gt[rows],
+                ious=bx.iou(self.boxes[rows], self.gt[rows]),
+                lookahead=lambda cand, valid: self._lookahead(rows, cand, valid),
+            )
+        return ctx
+
+    def apply(self, rows: torch.Tensor, decision: torch.Tensor | Decision) -> None:
+        """Record the decisions for ``rows``; Stop ends an episode, a view id observes it."""
+        if not isinstance(decision, Decision):
+            decision = Decision(decision)
+        actions = decision.actions.to(rows.device).long()
+        if actions.shape != rows.shape:
+            raise ValueError(f"policy returned {tuple(actions.shape)} actions for {len(rows)} episodes")
+        go = actions > STOP
+        if (actions < 0).any() or (actions > self.num_views).any():
+            raise ValueError("policy returned an action outside 0..M")
+        selectable = self.available[rows] & ~self.observed[rows]
+        if not selectable[go, actions[go] - 1].all():
+            raise ValueError("policy chose an observed or unavailable viewpoint")
+        for j, r in enumerate(rows.tolist()):
+            lp = None if decision.log_prob is None else float(decision.log_prob[j])
+            self.records[r].decisions.append(
+                DecisionRecord(
+                    step=int(self.n_obs[r]),
+                    state=self.state[r].detach().cpu().clone(),
+                    observed=self.observed[r].cpu().clone(),
+                    available=self.available[r].cpu().clone(),
+                    action=int(actions[j]),
+                    log_prob=lp,
+                )
+            )
+        stops = rows[~go]
+        self.live[stops] = False
+        for r in stops.tolist():
+            self.records[r].stop_reason = "policy"
+        self.observe(rows[go], actions[go])
+
+    def run(self, policy: Policy) -> list[EpisodeRecord]:
+        """Step every episode to its end with ``policy``."""
+        privileged = bool(getattr(policy, "privileged", False))
+        while len(rows := self.settle()):
+            with torch.no_grad():
+                decision = policy.decide(self.context(rows, privileged))
+            self.apply(rows, decision)
+        return self.records
+
+
+def take_rows(prompt, idx: Sequence[int]):
+    """Rows ``idx`` of a PromptBatch (a dataclass or NamedTuple of (B, ...) tensors)."""
+    index = torch.as_tensor(list(idx), dtype=torch.long)
+    if dataclasses.is_dataclass(prompt):
+        names = [f.name for f in dataclasses.fields(prompt)]
+    else:
+        names = list(prompt._fields)
+    values = {}
+    for n in names:
+        v = getattr(prompt, n)
+        values[n] = v[index.to(v.device)] if isinstance(v, torch.Tensor) else v
+    return type(prompt)(**values)
+
+
+def run_episodes(
+    localizer,
+    cache,
+    episodes: Sequence[EpisodeSpec],
+    prompt,
+    policy: Policy,
+    sat_px: int,
+    max_obs: int = MAX_OBSERVATIONS,
+    batch_size: int = 256,
+) -> list[EpisodeRecord]:
+    """Run ``episodes`` (with ``prompt``, a PromptBatch with one row per episode) to the end,
+    ``batch_size`` at a time (1 = one episode at a time), and return their records in order."""
+    records: list[EpisodeRecord] = []
+    for lo in range(0, len(episodes), batch_size):
+        idx = range(lo, min(lo + batch_size, len(episodes)))
+        with torch.no_grad():
+            tokens, pad = localizer.encode_prompt(take_rows(prompt, idx))
+        batch = EpisodeBatch(localizer, cache, [episodes[i] for i in idx], tokens, pad, sat_px, max_obs)
+        records.extend(batch.run(policy))
+    return records

@@ -1,0 +1,75 @@
+"""The gain-cost step reward of SPEC §9, its movement-aware variant, and return-to-go.
+
+A trajectory with T observations (the initial one included) has IoUs ``u_1..u_T``,
+normalized centre distances ``rho_1..rho_T`` (centre distance / satellite diagonal) and
+viewpoints ``v_1..v_T``.  Its decisions are ``d_1..d_{T-1} = Continue`` and, when the
+policy stopped, ``d_T = Stop``; an episode ended by the 7-observation limit (or by having
+no view left) has no decision after its last observation.  Rewards, one per decision:
+
+* Stop: 0
+* Continue with ``u_t^max == 0`` and ``u_{t+1} == 0`` (and the Δρ fallback on):
+  ``Δρ_t - cost_t`` with ``Δρ_t = min_{k<=t} rho_k - rho_{t+1}``
+* otherwise: ``(u_{t+1} - u_t^max) - cost_t`` with ``u_t^max = max_{k<=t} u_k``
+
+``cost_t = lam + lam_move * angle(v_t, v_{t+1})``, the angle flown around the scene centre
+in **degrees** (``ViewpointGrid.angle_between_deg``); ``lam_move = 0`` is the paper's flat
+cost, so ``lam_move`` is "reward per degree flown".
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    lam: float = 0.01
+    """Flat cost of acquiring one more view (paper: 0.01)."""
+    lam_move: float = 0.0
+    """Extra cost per degree flown between consecutive viewpoints (0 = the paper's reward)."""
+    delta_rho: bool = True
+    """Use the centre-distance fallback when both u_t^max and u_{t+1} are 0 (paper ablation)."""
+
+
+def step_rewards(
+    ious: Sequence[float],
+    rhos: Sequence[float],
+    views: Sequence[int],
+    stopped: bool,
+    cfg: RewardConfig = RewardConfig(),
+    angles_deg: np.ndarray | None = None,
+) -> np.ndarray:
+    """Rewards of every decision of one trajectory, (T - 1 + stopped,) float64.
+
+    ``ious``, ``rhos``, ``views``: length T, per observation in order.  ``stopped``: the
+    policy chose Stop after the last observation.  ``angles_deg``: (M, M) angle between
+    viewpoint ids (index id - 1), required when ``cfg.lam_move`` is non-zero.
+    """
+    u = np.asarray(ious, dtype=np.float64)
+    rho = np.asarray(rhos, dtype=np.float64)
+    if not (len(u) == len(rho) == len(views)) or len(u) == 0:
+        raise ValueError("ious, rhos and views need one entry per observation")
+    if cfg.lam_move and angles_deg is None:
+        raise ValueError("lam_move needs the viewpoint angle matrix")
+    rewards = []
+    for t in range(len(u) - 1):  # Continue from observation t+1 to t+2 (0-based t)
+        u_max = u[: t + 1].max()
+        cost = cfg.lam
+        if cfg.lam_move:
+            cost += cfg.lam_move * float(angles_deg[views[t] - 1, views[t + 1] - 1])
+        if cfg.delta_rho and u_max == 0 and u[t + 1] == 0:
+            rewards.append(rho[: t + 1].min() - rho[t + 1] - cost)
+        else:
+            rewards.append(u[t + 1] - u_max - cost)
+    if stopped:
+        rewards.append(0.0)
+    return np.asarray(rewards, dtype=np.float64)
+
+
+def returns_to_go(rewards: Sequence[float]) -> np.ndarray:
+    """R_t = sum_{k >= t} r_k, (D,) -> (D,) float64."""
+    r = np.asarray(rewards, dtype=np.float64)
+    return np.cumsum(r[::-1])[::-1].copy()
