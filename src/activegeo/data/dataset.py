@@ -168,7 +168,9 @@ def decode_image(path: Path, expected_wh: tuple[int, int] | None = None) -> np.n
         with Image.open(path) as im:
             im.load()  # raises on truncated data (PIL decodes lazily)
             arr = np.array(im.convert("RGB"), dtype=np.uint8)  # writable copy
-    except (OSError, UnidentifiedImageError, SyntaxError, ValueError) as exc:
+    except UnidentifiedImageError:
+        raise UserError("corrupt or truncated image (unknown format)", path) from None
+    except (OSError, SyntaxError, ValueError) as exc:
         raise UserError(f"corrupt or truncated image ({exc})", path) from None
     if expected_wh is not None and (arr.shape[1], arr.shape[0]) != tuple(expected_wh):
         raise UserError(
@@ -282,6 +284,7 @@ class GeoDataset:
         self.grid = self._grid()
         self._scene_set = set(self.scenes)
         self._index_files()
+        self._rejected: set = set()  # (scene, target) of rejected lines, when collecting
         self.targets = self._parse_lines(rows, self.split_dir / "annotations.jsonl", self._parse_target)
         self._targets = {}
         for t in self.targets:
@@ -375,6 +378,7 @@ class GeoDataset:
                 out.append(parse(row))
             except _LineError as exc:
                 self._problem(str(exc), path, lines[i])
+                self._rejected.add((row.get("scene"), row.get("target")))
         return out
 
     def _check_duplicates(self, items, key, filename: str, what: str) -> None:
@@ -456,7 +460,8 @@ class GeoDataset:
         text = _get(row, "text", lambda v: isinstance(v, str), "a string", required=False)
         box = np.asarray(box, np.float64) if box is not None else None
         if self._validate:
-            if (scene, target) not in self._targets:
+            # a target whose own line was rejected is reported there, not again here
+            if (scene, target) not in self._targets and (scene, target) not in self._rejected:
                 raise _LineError(f"unknown target {target} of scene '{scene}'")
             if not self._available[scene][view - 1]:
                 raise _LineError(f"initial_view {view} is unavailable in scene '{scene}'")
