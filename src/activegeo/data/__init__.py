@@ -1,0 +1,1 @@
+"""Datasets on disk: building SynthGeo, reading, validating and summarizing the layout."""

@@ -1,0 +1,1 @@
+"""SynthGeo: procedural scenes, renderer, text prompts and dataset presets (SPEC §4)."""
