@@ -1,0 +1,277 @@
+"""The localizer: MoPT single-view base + ActiveMoPT multi-view query update (SPEC §5).
+
+Shapes: B batch, N UAV tokens, Ns satellite tokens (row-major over ``sat_grid``), P prompt
+tokens, Nq object queries, d model width.  Boxes are normalized cxcywh on the satellite.
+
+Flow per episode: ``P = encode_prompt(prompt)``; ``Q_1 = Attn_init(P, F_UAV1)``;
+``Q_t = Attn_mv(Q_{t-1}, F_UAVt)``; ``decode(Q_t)``: the query tokens attend to the
+satellite tokens (``Attn_sat``), a pooled query scores every satellite cell (``sat_attn``,
+the target-centre auxiliary's logits), and a DETR-style decoder with ``Nq`` object queries
+reads the satellite memory (tokens plus that heat map) and the query tokens.  Each object
+query's centre is a soft-argmax over satellite cells refined by an offset, so boxes start
+on the grid instead of at random.
+
+Every satellite-side projection runs on the un-expanded satellite tokens: a batch of
+candidates that share a satellite may pass ``sat_tokens`` with batch 1.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from activegeo.models.backbones import build_image_encoder, build_text_encoder
+from activegeo.models.prompt_encoder import PromptBatch, PromptEncoder
+
+
+class Attention(nn.Module):
+    """Multi-head attention; ``kv`` may have batch 1 (broadcast), ``key_pad`` True = ignore.
+
+    ``k_extra`` / ``v_extra`` (B, Lk, d) are added to the projected keys / values.
+    """
+
+    def __init__(self, d: int, heads: int):
+        super().__init__()
+        if d % heads:
+            raise ValueError(f"d={d} not divisible by heads={heads}")
+        self.heads = heads
+        self.q, self.k, self.v, self.o = (nn.Linear(d, d) for _ in range(4))
+
+    def _split(self, x):
+        b, n, d = x.shape
+        return x.view(b, n, self.heads, d // self.heads).transpose(1, 2)
+
+    def forward(self, x, kv, key_pad=None, k_extra=None, v_extra=None):
+        b = x.shape[0]
+        k, v = self.k(kv), self.v(kv)
+        if k_extra is not None:
+            k, v = k + k_extra, v + v_extra
+        q = self._split(self.q(x))
+        k, v = self._split(k).expand(b, -1, -1, -1), self._split(v).expand(b, -1, -1, -1)
+        mask = None if key_pad is None else ~key_pad[:, None, None, :]
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+        return self.o(out.transpose(1, 2).reshape(x.shape))
+
+
+def _ffn(d: int, hidden: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(d, hidden), nn.GELU(), nn.Linear(hidden, d))
+
+
+class CrossBlock(nn.Module):
+    """x attends to kv, then FFN; residual + LayerNorm after each (post-norm). (B, L, d) -> same."""
+
+    def __init__(self, d: int, heads: int, ffn: int):
+        super().__init__()
+        self.attn = Attention(d, heads)
+        self.norm1 = nn.LayerNorm(d)
+        self.ffn = _ffn(d, ffn)
+        self.norm2 = nn.LayerNorm(d)
+
+    def forward(self, x, kv, key_pad=None):
+        x = self.norm1(x + self.attn(x, kv, key_pad))
+        return self.norm2(x + self.ffn(x))
+
+
+class DecoderLayer(nn.Module):
+    """Object queries: attention over [queries; prompt query tokens], then over the satellite
+    memory (tokens + heat map), then FFN; post-norm."""
+
+    def __init__(self, d: int, heads: int, ffn: int):
+        super().__init__()
+        self.self_attn = Attention(d, heads)
+        self.cross_attn = Attention(d, heads)
+        self.k_heat = nn.Parameter(torch.zeros(d))
+        self.v_heat = nn.Parameter(torch.zeros(d))
+        self.ffn = _ffn(d, ffn)
+        self.norms = nn.ModuleList(nn.LayerNorm(d) for _ in range(3))
+
+    def forward(self, h, q_tokens, prompt_pad, sat, heat):
+        ctx = torch.cat([h, q_tokens], dim=1)
+        pad = torch.cat([prompt_pad.new_zeros(h.shape[:2]), prompt_pad], dim=1)
+        h = self.norms[0](h + self.self_attn(h, ctx, pad))
+        extra = heat[..., None]
+        h = self.norms[1](h + self.cross_attn(h, sat, None, extra * self.k_heat, extra * self.v_heat))
+        return self.norms[2](h + self.ffn(h))
+
+
+def masked_mean(tokens: torch.Tensor, pad: torch.Tensor) -> torch.Tensor:
+    """(B, P, d), pad (B, P) True = padding -> (B, d) mean over real tokens."""
+    keep = (~pad).to(tokens.dtype)[..., None]
+    return (tokens * keep).sum(1) / keep.sum(1).clamp(min=1.0)
+
+
+def top_box(out: dict) -> tuple[torch.Tensor, torch.Tensor]:
+    """Highest-scoring query of a decode output -> (boxes (B, 4) normalized cxcywh, scores (B,))."""
+    logits = out["pred_logits"]
+    idx = logits.argmax(dim=1)
+    boxes = out["pred_boxes"].gather(1, idx[:, None, None].expand(-1, 1, 4))[:, 0]
+    return boxes, torch.sigmoid(logits.gather(1, idx[:, None])[:, 0])
+
+
+class Localizer(nn.Module):
+    """MoPT / ActiveMoPT localizer; see the module docstring and docs/interfaces.md."""
+
+    def __init__(
+        self,
+        uav_encoder: nn.Module,
+        sat_encoder: nn.Module,
+        prompt_encoder: PromptEncoder,
+        *,
+        d: int,
+        heads: int,
+        ffn: int,
+        num_queries: int,
+        decoder_layers: int,
+        sat_grid: tuple[int, int],
+        reuse_init_for_mv: bool = False,
+    ):
+        super().__init__()
+        self.uav_encoder, self.sat_encoder, self.prompt_encoder = uav_encoder, sat_encoder, prompt_encoder
+        self.d, self.num_queries, self.sat_grid = d, num_queries, tuple(sat_grid)
+        self.reuse_init_for_mv = reuse_init_for_mv
+        self.attn_init = CrossBlock(d, heads, ffn)
+        self.attn_mv = CrossBlock(d, heads, ffn)
+        self.attn_sat = CrossBlock(d, heads, ffn)
+        self.heat_q, self.heat_s = nn.Linear(d, d), nn.Linear(d, d)
+        self.query_embed = nn.Parameter(torch.randn(num_queries, d) * 0.1)
+        self.decoder = nn.ModuleList(DecoderLayer(d, heads, ffn) for _ in range(decoder_layers))
+        self.class_head = nn.Linear(d, 1)
+        self.ref_q, self.ref_s = nn.Linear(d, d), nn.Linear(d, d)
+        self.box_head = nn.Sequential(nn.Linear(d, d), nn.GELU(), nn.Linear(d, 4))
+        nn.init.zeros_(self.box_head[-1].weight)
+        with torch.no_grad():  # start as centred boxes of ~8% of the image side
+            self.box_head[-1].bias.copy_(torch.tensor([0.0, 0.0, -2.4, -2.4]))
+        gh, gw = self.sat_grid
+        ys, xs = torch.meshgrid((torch.arange(gh) + 0.5) / gh, (torch.arange(gw) + 0.5) / gw, indexing="ij")
+        self.register_buffer("cell_centres", torch.stack([xs, ys], -1).view(-1, 2), persistent=False)
+
+    # --- encoders --------------------------------------------------------------------
+    def encode_views(self, images: torch.Tensor) -> torch.Tensor:
+        """(B, 3, U, U) float [0, 1] -> UAV tokens (B, N, d) with positional encoding."""
+        return self.uav_encoder(images)
+
+    def encode_satellite(self, images: torch.Tensor) -> torch.Tensor:
+        """(B, 3, S, S) float [0, 1] -> satellite tokens (B, Ns, d) with positional encoding."""
+        return self.sat_encoder(images)
+
+    def encode_prompt(self, prompt: PromptBatch) -> tuple[torch.Tensor, torch.Tensor]:
+        """PromptBatch -> tokens (B, P, d), pad (B, P) True = padding."""
+        return self.prompt_encoder(prompt)
+
+    # --- query state -----------------------------------------------------------------
+    def init_query(self, prompt_tokens, prompt_pad, view_tokens) -> torch.Tensor:
+        """Attn_init: prompt tokens (B, P, d) attend to the first view (B, N, d) -> Q_1 (B, P, d)."""
+        q = self.attn_init(prompt_tokens, view_tokens)
+        return q.masked_fill(prompt_pad[..., None], 0.0)
+
+    def update_query(self, q, prompt_pad, view_tokens) -> torch.Tensor:
+        """Attn_mv (Attn_init in the reuse ablation): Q_{t-1} (B, P, d) + view (B, N, d) -> Q_t."""
+        block = self.attn_init if self.reuse_init_for_mv else self.attn_mv
+        return block(q, view_tokens).masked_fill(prompt_pad[..., None], 0.0)
+
+    # --- prediction ------------------------------------------------------------------
+    def decode(self, q, prompt_pad, sat_tokens) -> dict:
+        """Q (B, P, d), pad (B, P), satellite tokens (B or 1, Ns, d) ->
+        ``pred_logits`` (B, Nq) objectness logits, ``pred_boxes`` (B, Nq, 4) normalized
+        cxcywh, ``sat_attn`` (B, Ns) target-cell logits."""
+        b, scale = q.shape[0], 1.0 / math.sqrt(self.d)
+        qs = self.attn_sat(q, sat_tokens).masked_fill(prompt_pad[..., None], 0.0)
+        pooled = self.heat_q(masked_mean(qs, prompt_pad))
+        # matmul broadcasts a batch-1 satellite over the queries' batch
+        sat_attn = (self.heat_s(sat_tokens) @ pooled[..., None])[..., 0] * scale
+        heat = torch.log1p(torch.softmax(sat_attn, dim=1) * sat_attn.shape[1])
+        h = self.query_embed.expand(b, -1, -1)
+        for layer in self.decoder:
+            h = layer(h, qs, prompt_pad, sat_tokens, heat)
+        ref_logits = self.ref_q(h) @ self.ref_s(sat_tokens).transpose(1, 2) * scale
+        ref = torch.softmax(ref_logits + sat_attn[:, None, :], dim=-1) @ self.cell_centres
+        delta = self.box_head(h)
+        centre = torch.sigmoid(torch.logit(ref.clamp(1e-4, 1 - 1e-4)) + delta[..., :2])
+        boxes = torch.cat([centre, torch.sigmoid(delta[..., 2:])], dim=-1)
+        return {"pred_logits": self.class_head(h)[..., 0], "pred_boxes": boxes, "sat_attn": sat_attn}
+
+    def forward(self, sat_tokens, view_tokens, view_mask, prompt: PromptBatch) -> list[dict]:
+        """Satellite tokens (B, Ns, d), view tokens (B, T, N, d), view_mask (B, T) True = real
+        (step 0 must be real), prompt -> list over t of ``decode`` outputs, each also holding
+        ``query`` Q_t (B, P, d) and ``prompt_pad`` (B, P).  A padded step keeps Q of the
+        step before, so its output repeats the last real one."""
+        tokens, pad = self.encode_prompt(prompt)
+        q = self.init_query(tokens, pad, view_tokens[:, 0])
+        outs = [{**self.decode(q, pad, sat_tokens), "query": q, "prompt_pad": pad}]
+        for t in range(1, view_tokens.shape[1]):
+            q_new = self.update_query(q, pad, view_tokens[:, t])
+            q = torch.where(view_mask[:, t, None, None], q_new, q)
+            outs.append({**self.decode(q, pad, sat_tokens), "query": q, "prompt_pad": pad})
+        return outs
+
+    @property
+    def state_dim(self) -> int:
+        return self.d + 5
+
+    def state_embedding(self, q, prompt_pad, out) -> torch.Tensor:
+        """Policy input (B, d + 5), detached: pooled Q (d) + top box cxcywh (4) + its score (1)."""
+        boxes, scores = top_box(out)
+        return torch.cat([masked_mean(q, prompt_pad), boxes, scores[:, None]], dim=1).detach()
+
+    # --- training helpers ------------------------------------------------------------
+    def frozen_in_multiview(self) -> list[nn.Module]:
+        """Modules frozen in stage 1: the encoders (image and prompt) and Attn_init."""
+        return [self.uav_encoder, self.sat_encoder, self.prompt_encoder, self.attn_init]
+
+    def encoder_hash(self) -> str:
+        """sha256 over the image encoders' weights (names, dtypes, shapes, bytes): the feature cache key."""
+        h = hashlib.sha256()
+        for prefix, module in (("uav", self.uav_encoder), ("sat", self.sat_encoder)):
+            for name, t in sorted(module.state_dict().items()):
+                t = t.detach().cpu().contiguous()
+                h.update(f"{prefix}.{name}:{t.dtype}:{tuple(t.shape)}".encode())
+                h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+        return h.hexdigest()
+
+
+DEFAULTS: dict = {
+    "d": 64,
+    "heads": 4,
+    "ffn": 128,
+    "num_queries": 16,
+    "decoder_layers": 2,
+    "uav_px": 64,
+    "sat_px": 128,
+    "image_backbone": "cnn",
+    "text_backbone": "words",
+    "vocab_size": 2,
+    "text_layers": 1,
+    "max_text_len": 32,
+    "fourier_freqs": 8,
+    "cnn_widths": [16, 32, 48],
+    "cnn_extra_blocks": 1,
+    "dinov2_path": None,
+    "clip_path": None,
+    "freeze_pretrained": True,
+    "reuse_init_for_mv": False,
+}
+
+
+def build_localizer(**numbers) -> Localizer:
+    """Build a :class:`Localizer` from plain numbers (see :data:`DEFAULTS`); the resolved
+    numbers are kept as ``loc.config`` so a checkpoint can rebuild the same model."""
+    unknown = set(numbers) - set(DEFAULTS)
+    if unknown:
+        raise TypeError(f"unknown localizer settings: {sorted(unknown)}")
+    cfg = {**DEFAULTS, **numbers}
+    cfg["cnn_widths"] = list(cfg["cnn_widths"])
+    d = cfg["d"]
+    kw = {k: cfg[k] for k in ("cnn_widths", "cnn_extra_blocks", "dinov2_path", "clip_path",
+                              "freeze_pretrained", "vocab_size", "text_layers", "heads", "max_text_len")}
+    uav = build_image_encoder(cfg["image_backbone"], d, **kw)
+    sat = build_image_encoder(cfg["image_backbone"], d, **kw)
+    prompt = PromptEncoder(d, build_text_encoder(cfg["text_backbone"], d, **kw), cfg["fourier_freqs"])
+    loc = Localizer(uav, sat, prompt, d=d, heads=cfg["heads"], ffn=cfg["ffn"],
+                    num_queries=cfg["num_queries"], decoder_layers=cfg["decoder_layers"],
+                    sat_grid=sat.grid(cfg["sat_px"]), reuse_init_for_mv=cfg["reuse_init_for_mv"])
+    loc.config = cfg
+    return loc
