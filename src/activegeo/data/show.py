@@ -1,6 +1,6 @@
 """Contact sheet of one scene (``activegeo data show``), for a person to look at.
 
-Left: the satellite image with every target's ``sat_box`` (thick, labelled ``t<id>``) and its
+Left: the satellite image with every target's ``sat_box`` (3 px, labelled ``t<id>``) and its
 look-alikes (thin, same colour).  Right: every view in ring rows (one row per ring, azimuth
 order), each with every visible target's box and point drawn and the target's visibility
 printed below it; unavailable views are grey.  Below: one legend line per target.
@@ -83,8 +83,11 @@ def contact_sheet(root: str | Path, split: str, scene: str, out_png: str | Path)
         for box in t.lookalike_sat_boxes if t.lookalike_sat_boxes is not None else []:
             draw.rectangle(_shift(box * sat_scale, PAD, TITLE), outline=colour, width=1)
         x0, y0, x1, y1 = _shift(t.sat_box * sat_scale, PAD, TITLE)
-        draw.rectangle((x0, y0, x1, y1), outline=colour, width=2)
-        draw.text((x0, max(TITLE, y0 - LINE)), f"t{t.target}", fill=colour, font=font)
+        draw.rectangle((x0, y0, x1, y1), outline=colour, width=3)
+        # label on a dark patch so it reads on any ground colour
+        label_xy = (x0, max(TITLE, y0 - LINE - 1))
+        draw.rectangle(draw.textbbox(label_xy, f"t{t.target}", font=font), fill=BACKGROUND)
+        draw.text(label_xy, f"t{t.target}", fill=colour, font=font)
 
     # views in ring rows
     grid_x = PAD + lay["sat"] + PAD
