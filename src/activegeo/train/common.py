@@ -12,6 +12,7 @@ import json
 import math
 import os
 import random
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -24,7 +25,8 @@ from activegeo.utils.errors import UserError
 from activegeo.utils.io import atomic_path, atomic_write_json, read_json
 
 STATE_FILE = "train_state.pt"
-CONFIG_FILE = "config.json"
+CONFIG_FILE = "train_config.json"
+LATEST_FILE = "latest.json"
 
 
 @dataclass
@@ -59,7 +61,8 @@ class DistContext:
         if not self.distributed:
             return module
         ids = [self.device.index] if self.device.type == "cuda" else None
-        return torch.nn.parallel.DistributedDataParallel(module, device_ids=ids)
+        # stage-specific modules (e.g. Attn_mv in stage single) get no gradient
+        return torch.nn.parallel.DistributedDataParallel(module, device_ids=ids, find_unused_parameters=True)
 
 
 def init_distributed(device: str = "auto") -> DistContext:
@@ -117,18 +120,18 @@ def set_rng_state(state: dict[str, Any]) -> None:
     torch.set_rng_state(state["torch"])
 
 
-def save_training_state(run_dir: Path, step: int, optimizer, scheduler, extra: dict | None = None) -> None:
+def save_training_state(ckpt_dir: Path, step: int, optimizer, scheduler, extra: dict | None = None) -> None:
     """Optimizer, scheduler, RNG and step, atomically (weights are saved separately as safetensors)."""
     payload = {"step": step, "optimizer": optimizer.state_dict(), "rng": rng_state(),
                "scheduler": scheduler.state_dict() if scheduler is not None else None,
                "extra": extra or {}}
-    with atomic_path(Path(run_dir) / STATE_FILE) as tmp:
+    with atomic_path(Path(ckpt_dir) / STATE_FILE) as tmp:
         torch.save(payload, tmp)
 
 
-def load_training_state(run_dir: Path, optimizer, scheduler) -> tuple[int, dict]:
+def load_training_state(ckpt_dir: Path, optimizer, scheduler) -> tuple[int, dict]:
     """Restore what :func:`save_training_state` wrote; returns (step, extra)."""
-    path = Path(run_dir) / STATE_FILE
+    path = Path(ckpt_dir) / STATE_FILE
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
         optimizer.load_state_dict(payload["optimizer"])
@@ -150,6 +153,44 @@ def save_config(run_dir: Path, config: Any) -> None:
 
 def load_config(run_dir: Path) -> dict:
     return read_json(Path(run_dir) / CONFIG_FILE)
+
+
+def checkpoint_dir(run_dir: Path, step: int) -> Path:
+    return Path(run_dir) / f"ckpt-{step:07d}"
+
+
+def publish_checkpoint(run_dir: Path, step: int, done: bool = False) -> None:
+    """Point ``latest.json`` at the complete checkpoint folder of ``step`` and drop older ones.
+
+    A checkpoint folder is written whole before this pointer moves (one atomic rename), so a
+    kill at any moment leaves the previous checkpoint usable.
+    """
+    run_dir = Path(run_dir)
+    atomic_write_json(run_dir / LATEST_FILE, {"step": step, "dir": checkpoint_dir(run_dir, step).name,
+                                              "done": done})
+    for old in run_dir.glob("ckpt-*"):
+        if old.name != checkpoint_dir(run_dir, step).name:
+            shutil.rmtree(old, ignore_errors=True)
+
+
+def latest_checkpoint(run_dir: Path) -> tuple[Path, dict] | None:
+    """(folder, pointer) of the newest published checkpoint of a run, or None."""
+    pointer = Path(run_dir) / LATEST_FILE
+    if not pointer.is_file():
+        return None
+    info = read_json(pointer)
+    folder = Path(run_dir) / str(info.get("dir", ""))
+    if not folder.is_dir() or folder.parent != Path(run_dir):
+        raise UserError(f"points at a missing checkpoint folder {info.get('dir')!r}", pointer)
+    return folder, info
+
+
+def model_dir(run_dir: Path) -> Path:
+    """The weights folder of a finished (or the newest) checkpoint of a run."""
+    found = latest_checkpoint(run_dir)
+    if found is None:
+        raise UserError("not a training run (no latest.json)", run_dir)
+    return found[0]
 
 
 def _jsonable(obj):

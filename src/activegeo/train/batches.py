@@ -1,0 +1,104 @@
+"""Training batches for the localizer, drawn deterministically from (seed, step, rank).
+
+Every batch is a pure function of the seed, the step and the rank, so a resumed run sees
+exactly the batches the uninterrupted run would have seen.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from activegeo.data.dataset import GeoDataset, TargetViewDataset, to_tensor
+from activegeo.geometry.boxes import cxcywh_to_xyxy, denormalize, normalize, xyxy_to_cxcywh
+from activegeo.models.prompt_encoder import PROMPT_PARTS
+from activegeo.utils.seeding import derive_seed
+
+# the 7 non-empty subsets of {P, B, L}
+PROMPT_SUBSETS = [
+    frozenset(p for j, p in enumerate(PROMPT_PARTS) if mask >> j & 1) for mask in range(1, 8)
+]
+
+
+def step_generator(seed: int, step: int, rank: int, purpose: str) -> torch.Generator:
+    return torch.Generator().manual_seed(derive_seed(seed, purpose, step, rank))
+
+
+def prompt_item(target, view_id: int, view_px: int) -> dict:
+    """The prompt a user would give in view ``view_id``: point and box in UAV pixels, text."""
+    box = target.views[view_id - 1]
+    point = target.points[view_id - 1]
+    box_px = cxcywh_to_xyxy(denormalize(np.asarray(box, float), view_px, view_px))
+    if point is None:
+        point = ((box_px[0] + box_px[2]) / 2, (box_px[1] + box_px[3]) / 2)
+    return {"point": point, "box": box_px.tolist(), "text": target.text}
+
+
+def random_subsets(n: int, g: torch.Generator, has_text: list[bool]) -> list[frozenset]:
+    """A random non-empty prompt subset per sample; a sample without text never gets L alone."""
+    out = []
+    for i in range(n):
+        choices = PROMPT_SUBSETS if has_text[i] else [s for s in PROMPT_SUBSETS if s != {"L"}]
+        out.append(choices[int(torch.randint(len(choices), (1,), generator=g))])
+    return out
+
+
+@dataclass
+class SingleViewBatch:
+    """Stage-0 batch: views (B, 3, U, U), satellites (B, 3, S, S) in [0, 1], targets
+    (B, 4) normalized cxcywh on the satellite, prompt items (dicts) and their subsets."""
+
+    views: torch.Tensor
+    satellites: torch.Tensor
+    targets: torch.Tensor
+    items: list[dict]
+    subsets: list[frozenset]
+
+
+def single_view_batch(samples: TargetViewDataset, batch_size: int, seed: int, step: int,
+                      rank: int = 0) -> SingleViewBatch:
+    """Draw ``batch_size`` (scene, target, view) samples with replacement."""
+    g = step_generator(seed, step, rank, "single-view-batch")
+    idx = torch.randint(len(samples), (batch_size,), generator=g).tolist()
+    ds = samples.ds
+    views, sats, targets, items = [], [], [], []
+    for i in idx:
+        scene, target_id, view_id = samples.samples[i]
+        t = ds.target(scene, target_id)
+        view = ds.load_view(scene, view_id)
+        sat = ds.load_satellite(scene)
+        views.append(to_tensor(view))
+        sats.append(to_tensor(sat))
+        sat_h, sat_w = sat.shape[:2]
+        targets.append(torch.as_tensor(xyxy_to_cxcywh(normalize(t.sat_box, sat_w, sat_h)), dtype=torch.float32))
+        items.append(prompt_item(t, view_id, view.shape[1]))
+    subsets = random_subsets(batch_size, g, [bool(it["text"]) for it in items])
+    return SingleViewBatch(torch.stack(views), torch.stack(sats), torch.stack(targets), items, subsets)
+
+
+@dataclass
+class Trajectory:
+    """One multi-view training trajectory: the initial view first, then the others."""
+
+    scene: str
+    target: int
+    views: list[int]
+
+
+def sample_trajectories(samples: TargetViewDataset, batch_size: int, min_obs: int, max_obs: int,
+                        seed: int, step: int, rank: int = 0) -> tuple[list[Trajectory], torch.Generator]:
+    """Initial (scene, target, view) with enough visibility + T-1 random other available views,
+    T uniform in [min_obs, max_obs] (SPEC §5 stage 1: 2-4 observations)."""
+    g = step_generator(seed, step, rank, "multiview-batch")
+    ds: GeoDataset = samples.ds
+    out = []
+    for i in torch.randint(len(samples), (batch_size,), generator=g).tolist():
+        scene, target_id, first = samples.samples[i]
+        others = np.flatnonzero(ds.available_views(scene)) + 1
+        others = others[others != first]
+        t = int(torch.randint(min_obs, max_obs + 1, (1,), generator=g))
+        pick = torch.randperm(len(others), generator=g)[: t - 1].tolist()
+        out.append(Trajectory(scene, target_id, [first, *[int(others[j]) for j in pick]]))
+    return out, g

@@ -1,0 +1,282 @@
+"""Localizer trainer: stage ``single`` (MoPT base) and stage ``multiview`` (ActiveMoPT).
+
+Stage single trains the whole model on one view with a random non-empty prompt subset
+(and, switchable, the target-centre auxiliary and dihedral satellite augmentation).
+Stage multiview starts from a single-view run, freezes the encoders and Attn_init, and
+trains on 2-4 observations per trajectory from the feature cache with
+L_MV = L_Det(1) + L_Det(T) + L_PI.
+
+Batches are a pure function of (seed, step, rank) (see :mod:`activegeo.train.batches`),
+so ``--resume`` continues exactly where a killed run stopped.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from activegeo.data.dataset import GeoDataset, TargetViewDataset
+from activegeo.models.augment import augment_batch
+from activegeo.models.checkpoint import load_localizer, save_localizer
+from activegeo.models.feature_cache import FeatureCache
+from activegeo.models.localizer import build_localizer
+from activegeo.models.losses import multiview_loss, single_view_loss
+from activegeo.models.prompt_encoder import make_prompt_batch
+from activegeo.models.tokenizer import WordTokenizer
+from activegeo.train.batches import prompt_item, random_subsets, sample_trajectories, single_view_batch
+from activegeo.train.common import (
+    DistContext,
+    ScalarLogger,
+    check_finite,
+    checkpoint_dir,
+    init_distributed,
+    latest_checkpoint,
+    load_training_state,
+    model_dir,
+    publish_checkpoint,
+    save_config,
+    save_training_state,
+    unwrap,
+    warmup_cosine,
+)
+from activegeo.utils.errors import UserError
+from activegeo.utils.io import read_json
+from activegeo.utils.seeding import seed_everything
+
+
+@dataclass
+class LocalizerTrainConfig:
+    """Settings of one localizer training run (saved as ``train_config.json``)."""
+
+    data: str
+    """Dataset root (SPEC §3 layout)."""
+    out: str
+    """Run folder: checkpoints, logs, resolved config."""
+    stage: str = "single"
+    """``single`` (MoPT base, whole model) or ``multiview`` (Attn_mv + decoder)."""
+    init: str | None = None
+    """Single-view run folder to start stage multiview from (required there)."""
+    steps: int = 2000
+    batch_size: int = 32
+    lr: float = 5e-4
+    warmup: int = 100
+    weight_decay: float = 1e-4
+    grad_clip: float = 1.0
+    checkpoint_every: int = 250
+    log_every: int = 25
+    seed: int = 0
+    aux_centre: bool = True
+    """Target-centre CE on the satellite cell logits (ours, SPEC §5)."""
+    dihedral: bool = True
+    """Dihedral satellite augmentation with world-frame words rotated (stage single only)."""
+    min_obs: int = 2
+    max_obs: int = 4
+    use_pi: bool = True
+    tau: float = 0.5
+    pi_weights: tuple[float, float, float] = (3.0, 1.0, 0.5)
+    every_step: bool = False
+    """Supervise every step instead of first + final (ablation)."""
+    reuse_init: bool = False
+    """Reuse Attn_init for later views instead of Attn_mv (ablation; trains no Attn_mv)."""
+    max_scenes: int | None = None
+    """Multiview: train on at most this many training scenes (bounds the feature cache)."""
+    model: dict = field(default_factory=dict)
+    """Localizer builder settings (stage single; see models.localizer.DEFAULTS)."""
+    resume: bool = False
+
+
+# schedules per preset; the demo ones fit the 30-minute demo on 2 CPU cores
+SCHEDULES: dict[str, dict[str, dict]] = {
+    "tiny": {
+        "single": {"steps": 40, "batch_size": 8, "lr": 1e-3, "warmup": 5, "checkpoint_every": 20,
+                   "log_every": 10, "model": {"d": 32, "ffn": 64, "num_queries": 4, "decoder_layers": 1,
+                                               "cnn_widths": [8, 16, 32], "uav_px": 32, "sat_px": 48}},
+        "multiview": {"steps": 20, "batch_size": 8, "lr": 5e-4, "warmup": 2, "checkpoint_every": 10,
+                      "log_every": 5},
+    },
+    "demo": {
+        "single": {"steps": 4000, "batch_size": 32, "lr": 5e-4, "warmup": 150, "checkpoint_every": 250},
+        "multiview": {"steps": 1500, "batch_size": 32, "lr": 2e-4, "warmup": 50, "checkpoint_every": 250,
+                      "max_scenes": 600},
+    },
+}
+SCHEDULES["paper"] = SCHEDULES["large"] = SCHEDULES["demo"]
+
+
+def schedule(preset: str, stage: str) -> dict:
+    if preset not in SCHEDULES:
+        raise UserError(f"unknown schedule preset {preset!r} (choose from {sorted(SCHEDULES)})")
+    return dict(SCHEDULES[preset][stage])
+
+
+def _build_or_resume(cfg: LocalizerTrainConfig, train: GeoDataset, run: Path):
+    """-> (localizer, tokenizer, resumed checkpoint folder or None)."""
+    found = latest_checkpoint(run) if cfg.resume else None
+    if found is not None:
+        loc, tok, _ = load_localizer(found[0], reuse_init_for_mv=cfg.reuse_init)
+        return loc, tok, found[0]
+    if cfg.stage == "single":
+        tok = WordTokenizer.build(t.text for t in train.targets if t.text)
+        sizes = _image_sizes(train)
+        loc = build_localizer(**{**sizes, **cfg.model, "vocab_size": tok.vocab_size})
+        return loc, tok, None
+    if not cfg.init:
+        raise UserError("stage multiview needs --init: the single-view run to start from")
+    loc, tok, _ = load_localizer(model_dir(Path(cfg.init)), reuse_init_for_mv=cfg.reuse_init)
+    return loc, tok, None
+
+
+def _image_sizes(ds: GeoDataset) -> dict:
+    scene = ds.scenes[0]
+    return {"uav_px": int(ds.load_view(scene, int(ds.available_views(scene).argmax()) + 1).shape[1]),
+            "sat_px": int(ds.load_satellite(scene).shape[1])}
+
+
+def _trainable(loc, stage: str, reuse_init: bool) -> list[torch.nn.Parameter]:
+    for p in loc.parameters():
+        p.requires_grad_(True)
+    if stage == "multiview":
+        for module in loc.frozen_in_multiview():
+            for p in module.parameters():
+                p.requires_grad_(False)
+        if reuse_init:  # the ablation never uses Attn_mv
+            for p in loc.attn_mv.parameters():
+                p.requires_grad_(False)
+    return [p for p in loc.parameters() if p.requires_grad]
+
+
+def _single_step(cfg, loc, model, samples, tok, step, ctx, g_aug):
+    batch = single_view_batch(samples, cfg.batch_size, cfg.seed, step, ctx.rank)
+    sats, targets = batch.satellites, batch.targets
+    items = batch.items
+    if cfg.dihedral:
+        sats, targets, texts, _, _ = augment_batch(sats, targets, g_aug, [it["text"] for it in items])
+        items = [{**it, "text": t} for it, t in zip(items, texts, strict=True)]
+    dev = ctx.device
+    prompt = make_prompt_batch(items, batch.views.shape[-1], tok, batch.subsets).to(dev)
+    sat_tokens = loc.encode_satellite(sats.to(dev))
+    view_tokens = loc.encode_views(batch.views.to(dev))[:, None]
+    mask = torch.ones(view_tokens.shape[:2], dtype=torch.bool, device=dev)
+    out = model(sat_tokens, view_tokens, mask, prompt)[0]
+    return single_view_loss(out, targets.to(dev), loc.sat_grid,
+                            weights={"centre": 1.0 if cfg.aux_centre else 0.0})
+
+
+def _multiview_step(cfg, loc, model, samples, tok, cache, step, ctx):
+    trajs, g = sample_trajectories(samples, cfg.batch_size, cfg.min_obs, cfg.max_obs, cfg.seed,
+                                   step, ctx.rank)
+    ds, dev = samples.ds, ctx.device
+    feats = cache.get_many([t.scene for t in trajs])
+    T = max(len(t.views) for t in trajs)
+    n, d = feats[0].views.shape[1:]
+    views = torch.zeros(len(trajs), T, n, d, device=dev)
+    mask = torch.zeros(len(trajs), T, dtype=torch.bool, device=dev)
+    items, targets = [], []
+    for i, (traj, f) in enumerate(zip(trajs, feats, strict=True)):
+        ids = torch.tensor(traj.views) - 1
+        views[i, : len(ids)] = f.views[ids].to(dev)
+        mask[i, : len(ids)] = True
+        t = ds.target(traj.scene, traj.target)
+        items.append(prompt_item(t, traj.views[0], loc.config["uav_px"]))
+        sat_px = loc.config["sat_px"]
+        x0, y0, x1, y1 = (float(v) / sat_px for v in t.sat_box)
+        targets.append([(x0 + x1) / 2, (y0 + y1) / 2, x1 - x0, y1 - y0])
+    subsets = random_subsets(len(trajs), g, [bool(it["text"]) for it in items])
+    prompt = make_prompt_batch(items, loc.config["uav_px"], tok, subsets).to(dev)
+    sat = torch.stack([f.sat for f in feats]).to(dev)
+    outs = model(sat, views, mask, prompt)
+    w_s, w_m, w_r = cfg.pi_weights
+    return multiview_loss(outs, torch.tensor(targets, device=dev), mask, loc.sat_grid,
+                          weights={"centre": 1.0 if cfg.aux_centre else 0.0},
+                          every_step=cfg.every_step, use_pi=cfg.use_pi, tau=cfg.tau,
+                          w_s=w_s, w_m=w_m, w_r=w_r)
+
+
+def train_localizer(cfg: LocalizerTrainConfig, ctx: DistContext | None = None, progress: bool = True) -> Path:
+    """Train (or resume) one localizer run; returns the run folder. Rank 0 saves."""
+    if cfg.stage not in ("single", "multiview"):
+        raise UserError(f"--stage must be single or multiview (got {cfg.stage!r})")
+    ctx = ctx or init_distributed()
+    run = Path(cfg.out)
+    found = latest_checkpoint(run) if run.is_dir() else None
+    if found is not None and found[1].get("done") and cfg.resume:
+        return run  # finished earlier: nothing to do
+    if found is not None and not cfg.resume:
+        raise UserError("run folder already holds a checkpoint; pass --resume or pick another --out", run)
+    seed_everything(cfg.seed + ctx.rank)
+    train = GeoDataset(cfg.data, "train")
+    samples = TargetViewDataset(train)
+    if len(samples) == 0:
+        raise UserError("no training samples (no target visible enough in any view)", cfg.data)
+    loc, tok, resumed_from = _build_or_resume(cfg, train, run)
+    loc = loc.to(ctx.device)
+    params = _trainable(loc, cfg.stage, cfg.reuse_init)
+    loc.train()
+    model = ctx.wrap(loc)
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = warmup_cosine(opt, cfg.warmup, cfg.steps)
+    start = 0
+    if resumed_from is not None:
+        start, _ = load_training_state(resumed_from, opt, sched)
+    if ctx.is_main:
+        run.mkdir(parents=True, exist_ok=True)
+        save_config(run, dataclasses.asdict(cfg) | {"world_size": ctx.world_size, "model_resolved": loc.config})
+    cache = None
+    if cfg.stage == "multiview":
+        scenes = train.scenes[: cfg.max_scenes] if cfg.max_scenes else train.scenes
+        keep = set(scenes)
+        samples.samples = [s for s in samples.samples if s[0] in keep]
+        cache = FeatureCache(loc, train, ctx.device)
+    g_aug = torch.Generator().manual_seed(cfg.seed * 1000 + ctx.rank)
+    logger = ScalarLogger(run, enabled=ctx.is_main)
+    bar = tqdm(range(start, cfg.steps), initial=start, total=cfg.steps, disable=not (progress and ctx.is_main),
+               desc=f"train localizer ({cfg.stage})", dynamic_ncols=True)
+    t0 = time.time()
+    for step in bar:
+        g_aug.manual_seed(cfg.seed * 1_000_003 + step * 7919 + ctx.rank)
+        if cfg.stage == "single":
+            terms = _single_step(cfg, loc, model, samples, tok, step, ctx, g_aug)
+        else:
+            terms = _multiview_step(cfg, loc, model, samples, tok, cache, step, ctx)
+        check_finite(terms["loss"], step, run)
+        opt.zero_grad(set_to_none=True)
+        terms["loss"].backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+        opt.step()
+        sched.step()
+        if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps:
+            scalars = {f"losses/{k}": ctx.all_reduce_mean(v.detach()).item() for k, v in terms.items()}
+            scalars |= {"charts/lr": sched.get_last_lr()[0], "charts/grad_norm": float(grad_norm),
+                        "charts/steps_per_s": (step + 1 - start) / max(1e-9, time.time() - t0)}
+            logger.log(step + 1, scalars)
+            bar.set_postfix(loss=f"{scalars['losses/loss']:.3f}")
+        if (step + 1) % cfg.checkpoint_every == 0 or step + 1 == cfg.steps:
+            _save(run, step + 1, unwrap(model), tok, opt, sched, ctx, done=step + 1 == cfg.steps)
+    if start >= cfg.steps and ctx.is_main:  # resumed a run whose last checkpoint was the final step
+        publish_checkpoint(run, start, done=True)
+    logger.close()
+    ctx.barrier()
+    return run
+
+
+def _save(run: Path, step: int, loc, tok, opt, sched, ctx: DistContext, done: bool) -> None:
+    if ctx.is_main:
+        folder = checkpoint_dir(run, step)
+        save_localizer(folder, loc, tok, extra={"step": step})
+        save_training_state(folder, step, opt, sched)
+        publish_checkpoint(run, step, done=done)
+    ctx.barrier()
+
+
+def load_trained_localizer(run: str | Path, device="cpu", **overrides):
+    """(localizer in eval mode, tokenizer, train config dict) of a finished or newest run."""
+    run = Path(run)
+    loc, tok, _ = load_localizer(model_dir(run), device=device, **overrides)
+    loc.eval()
+    cfg_path = run / "train_config.json"
+    return loc, tok, read_json(cfg_path) if cfg_path.is_file() else {}
