@@ -24,6 +24,9 @@ class FakePrompt:
     point: torch.Tensor
     box: torch.Tensor
 
+    def take(self, index: torch.Tensor) -> FakePrompt:
+        return FakePrompt(self.point[index], self.box[index])
+
 
 @dataclass
 class FakeSceneFeatures:

@@ -21,14 +21,18 @@ from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
-from safetensors.torch import load_file, save_file
 from torch import nn
 
+from activegeo.models.checkpoint import (
+    CONFIG,
+    WEIGHTS,
+    load_state_strict,
+    read_checkpoint,
+    save_checkpoint,
+)
 from activegeo.utils.errors import UserError
-from activegeo.utils.io import atomic_path, atomic_write_json, read_json
 
-WEIGHTS_FILE = "policy.safetensors"
-CONFIG_FILE = "policy.json"
+POLICY_KIND = "policy"
 
 
 @dataclass(frozen=True)
@@ -130,33 +134,21 @@ class ActionPolicy(nn.Module):
         return PolicyOutput(actions, chosen, entropy, stop_logit, view)
 
     # --- persistence -------------------------------------------------------------------
-    def save(self, folder: str | Path) -> None:
-        """Write ``policy.safetensors`` + ``policy.json`` (the config) into ``folder``."""
-        folder = Path(folder)
-        folder.mkdir(parents=True, exist_ok=True)
-        with atomic_path(folder / WEIGHTS_FILE) as tmp:
-            save_file({k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}, tmp)
-        atomic_write_json(folder / CONFIG_FILE, {"format": "activegeo-policy", "config": asdict(self.cfg)})
+    def save(self, directory: str | Path, extra: dict | None = None) -> None:
+        """Write a ``kind="policy"`` checkpoint folder (config.json + model.safetensors)."""
+        save_checkpoint(directory, self, POLICY_KIND, asdict(self.cfg), extra=extra)
 
     @classmethod
-    def load(cls, folder: str | Path, map_location: str | torch.device = "cpu") -> ActionPolicy:
-        folder = Path(folder)
-        meta = read_json(folder / CONFIG_FILE)
-        if not isinstance(meta, dict) or meta.get("format") != "activegeo-policy":
-            raise UserError("not an ActiveGeo policy config", folder / CONFIG_FILE)
+    def load(cls, directory: str | Path, device: str | torch.device = "cpu") -> ActionPolicy:
+        """Rebuild and load a saved policy; a bad folder raises one UserError line."""
+        meta, state, _ = read_checkpoint(directory, POLICY_KIND)
         try:
             cfg = PolicyConfig(**meta["config"])
-        except (KeyError, TypeError) as exc:
-            raise UserError(f"bad policy config ({exc})", folder / CONFIG_FILE) from None
-        weights = folder / WEIGHTS_FILE
-        if not weights.is_file():
-            raise UserError("file is missing", weights)
+        except TypeError as exc:
+            raise UserError(f"checkpoint config does not describe a policy ({exc})", Path(directory) / CONFIG) from None
         policy = cls(cfg)
-        try:
-            policy.load_state_dict(load_file(str(weights), device=str(map_location)))
-        except (RuntimeError, OSError) as exc:
-            raise UserError(f"weights do not match the config ({exc})", weights) from None
-        return policy
+        load_state_strict(policy, state, Path(directory) / WEIGHTS)
+        return policy.to(device)
 
 
 def _joint(stop_logit: torch.Tensor, view: torch.Tensor) -> torch.Tensor:

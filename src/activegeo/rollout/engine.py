@@ -27,7 +27,6 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import NamedTuple, Protocol
 
-import numpy as np
 import torch
 
 from activegeo.geometry import boxes as bx
@@ -149,19 +148,6 @@ class EpisodeRecord:
         if self.ious:
             row["final_iou"] = self.final_iou
         return row
-
-
-def summarize(records: Sequence[EpisodeRecord]) -> dict[str, float]:
-    """SPEC §10 metrics of final predictions: episodes, miou, acc25, acc50, avg_views."""
-    ious = np.array([r.final_iou for r in records], dtype=np.float64)
-    views = np.array([r.num_views for r in records], dtype=np.float64)
-    return {
-        "episodes": len(records),
-        "miou": float(ious.mean()),
-        "acc25": float((ious >= 0.25).mean()),
-        "acc50": float((ious >= 0.50).mean()),
-        "avg_views": float(views.mean()),
-    }
 
 
 class EpisodeBatch:
@@ -352,20 +338,6 @@ class EpisodeBatch:
         return self.records
 
 
-def take_rows(prompt, idx: Sequence[int]):
-    """Rows ``idx`` of a PromptBatch (a dataclass or NamedTuple of (B, ...) tensors)."""
-    index = torch.as_tensor(list(idx), dtype=torch.long)
-    if dataclasses.is_dataclass(prompt):
-        names = [f.name for f in dataclasses.fields(prompt)]
-    else:
-        names = list(prompt._fields)
-    values = {}
-    for n in names:
-        v = getattr(prompt, n)
-        values[n] = v[index.to(v.device)] if isinstance(v, torch.Tensor) else v
-    return type(prompt)(**values)
-
-
 def run_episodes(
     localizer,
     cache,
@@ -376,13 +348,14 @@ def run_episodes(
     max_obs: int = MAX_OBSERVATIONS,
     batch_size: int = 256,
 ) -> list[EpisodeRecord]:
-    """Run ``episodes`` (with ``prompt``, a PromptBatch with one row per episode) to the end,
+    """Run ``episodes`` (with ``prompt``, a PromptBatch with one row per episode; rows are
+    taken with ``prompt.take``) to the end,
     ``batch_size`` at a time (1 = one episode at a time), and return their records in order."""
     records: list[EpisodeRecord] = []
     for lo in range(0, len(episodes), batch_size):
-        idx = range(lo, min(lo + batch_size, len(episodes)))
+        idx = list(range(lo, min(lo + batch_size, len(episodes))))
         with torch.no_grad():
-            tokens, pad = localizer.encode_prompt(take_rows(prompt, idx))
+            tokens, pad = localizer.encode_prompt(prompt.take(torch.as_tensor(idx)))
         batch = EpisodeBatch(localizer, cache, [episodes[i] for i in idx], tokens, pad, sat_px, max_obs)
         records.extend(batch.run(policy))
     return records

@@ -23,7 +23,6 @@ from activegeo.rollout.engine import (
     EpisodeBatch,
     EpisodeSpec,
     StepContext,
-    take_rows,
 )
 from activegeo.utils.seeding import derive_seed
 
@@ -136,9 +135,9 @@ def choose_best_order(
     """
     batches = []
     for lo in range(0, len(episodes), batch_size):
-        idx = range(lo, min(lo + batch_size, len(episodes)))
+        idx = list(range(lo, min(lo + batch_size, len(episodes))))
         with torch.no_grad():
-            tokens, pad = localizer.encode_prompt(take_rows(prompt, idx))
+            tokens, pad = localizer.encode_prompt(prompt.take(torch.as_tensor(idx)))
         batches.append(EpisodeBatch(localizer, cache, [episodes[i] for i in idx], tokens, pad, sat_px, max_obs))
     M = batches[0].num_views
     current = [torch.tensor([r.ious[-1] for r in b.records], dtype=torch.float64) for b in batches]
@@ -182,17 +181,13 @@ class OraclePolicy:
     def decide(self, ctx: StepContext) -> torch.Tensor:
         p = ctx.privileged
         u = p.ious
-        actions = torch.zeros(len(u), dtype=torch.long, device=u.device)
-        need = u <= self.stop_iou
-        if need.any():
-            M = ctx.observed.shape[1]
-            valid = (ctx.available & ~ctx.observed)[need]
-            cand = torch.arange(1, M + 1, device=u.device).expand(len(valid), M)
-            gain = p.lookahead(cand, valid) - u[need, None]
-            gain = torch.nan_to_num(gain, nan=float("-inf"))
-            best_gain, best = gain.max(1)
-            actions[need] = torch.where(best_gain > self.min_gain, best + 1, torch.zeros_like(best))
-        return actions
+        M = ctx.observed.shape[1]
+        # candidates only for rows that did not already stop on the IoU threshold
+        valid = ctx.available & ~ctx.observed & (u <= self.stop_iou)[:, None]
+        cand = torch.arange(1, M + 1, device=u.device).expand(len(u), M)
+        gain = torch.nan_to_num(p.lookahead(cand, valid) - u[:, None], nan=float("-inf"))
+        best_gain, best = gain.max(1)
+        return torch.where(best_gain > self.min_gain, best + 1, torch.zeros_like(best))
 
 
 class LearnedPolicy:

@@ -73,3 +73,12 @@ def returns_to_go(rewards: Sequence[float]) -> np.ndarray:
     """R_t = sum_{k >= t} r_k, (D,) -> (D,) float64."""
     r = np.asarray(rewards, dtype=np.float64)
     return np.cumsum(r[::-1])[::-1].copy()
+
+
+def episode_rewards(record, cfg: RewardConfig = RewardConfig(), angles_deg: np.ndarray | None = None) -> np.ndarray:
+    """:func:`step_rewards` of an engine ``EpisodeRecord`` (needs its ground-truth IoUs);
+    one reward per entry of ``record.decisions``."""
+    if not record.ious:
+        raise ValueError(f"episode {record.episode} has no ground truth, so no reward")
+    stopped = record.stop_reason == "policy"
+    return step_rewards(record.ious, record.rhos, record.views, stopped, cfg, angles_deg)

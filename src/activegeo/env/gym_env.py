@@ -1,0 +1,117 @@
+"""A Gymnasium environment over the episode engine: ``activegeo/ActiveGeo-v0``.
+
+Actions: ``Discrete(M + 1)``, 0 = Stop, i = fly to viewpoint i.  Observation: a Dict with
+``"state"`` (D_state,) float32, the localizer's detached state embedding, and
+``"observed"`` (M,) int8, the observation history (1 = observed).  ``info["action_mask"]``
+(M + 1,) int8 and :meth:`ActiveGeoEnv.action_masks` (bool) mark legal actions, the
+conventions of Gymnasium's Taxi and of MaskablePPO; Stop is always legal.  A masked action
+(an observed or unavailable viewpoint) is taken as Stop, with ``info["invalid_action"]``.
+
+Reward per SPEC §9 (:func:`activegeo.rollout.rewards.step_rewards`): 0 for Stop, the
+gain-cost reward for Continue.  The episode terminates on Stop, after the 7th observation,
+or when no viewpoint is left; ``info`` then holds the final ``iou`` and ``num_views``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import gymnasium as gym
+import numpy as np
+import torch
+from gymnasium import spaces
+
+from activegeo.rollout.engine import MAX_OBSERVATIONS, STOP, EpisodeBatch, EpisodeSpec
+from activegeo.rollout.rewards import RewardConfig, step_rewards
+
+
+class ActiveGeoEnv(gym.Env):
+    """One episode at a time from ``episodes`` (each needs ``gt_box``) and its ``prompt`` rows.
+
+    ``reset(options={"episode": i})`` picks episode index i; otherwise one is drawn with the
+    env's seeded generator.  ``angles_deg`` (M, M) is needed when ``reward.lam_move`` > 0.
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(
+        self,
+        localizer,
+        cache,
+        episodes: Sequence[EpisodeSpec],
+        prompt,
+        sat_px: int,
+        reward: RewardConfig | None = None,
+        max_obs: int = MAX_OBSERVATIONS,
+        angles_deg: np.ndarray | None = None,
+    ):
+        if not episodes or any(e.gt_box is None for e in episodes):
+            raise ValueError("the environment needs episodes with ground-truth boxes")
+        self.loc, self.cache, self.prompt = localizer, cache, prompt
+        self.episodes, self.sat_px, self.max_obs = list(episodes), sat_px, max_obs
+        self.reward_cfg, self.angles_deg = reward or RewardConfig(), angles_deg
+        self._batch = self._start(0)
+        state_dim, num_views = self._batch.state.shape[1], self._batch.num_views
+        self.observation_space = spaces.Dict(
+            {
+                "state": spaces.Box(-np.inf, np.inf, (state_dim,), np.float32),
+                "observed": spaces.MultiBinary(num_views),
+            }
+        )
+        self.action_space = spaces.Discrete(num_views + 1)
+        self._done = False
+
+    def _start(self, index: int) -> EpisodeBatch:
+        with torch.no_grad():
+            tokens, pad = self.loc.encode_prompt(self.prompt.take(torch.tensor([index])))
+        return EpisodeBatch(self.loc, self.cache, [self.episodes[index]], tokens, pad, self.sat_px, self.max_obs)
+
+    def _obs(self) -> dict[str, np.ndarray]:
+        return {
+            "state": self._batch.state[0].cpu().numpy().astype(np.float32),
+            "observed": self._batch.observed[0].cpu().numpy().astype(np.int8),
+        }
+
+    def action_masks(self) -> np.ndarray:
+        """(M + 1,) bool: Stop and every unseen available viewpoint."""
+        b = self._batch
+        views = (b.available[0] & ~b.observed[0]).cpu().numpy()
+        if self._done:
+            views[:] = False
+        return np.concatenate([[True], views])
+
+    def _info(self) -> dict:
+        rec = self._batch.records[0]
+        info = {"action_mask": self.action_masks().astype(np.int8), "episode": rec.episode}
+        info.update(iou=rec.ious[-1], num_views=rec.num_views, box=np.asarray(rec.boxes[-1]))
+        return info
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        if options and "episode" in options:
+            index = int(options["episode"])
+            if not 0 <= index < len(self.episodes):
+                raise ValueError(f"episode index {index} outside 0..{len(self.episodes) - 1}")
+        else:
+            index = int(self.np_random.integers(len(self.episodes)))
+        self._batch = self._start(index)
+        self._done = False
+        return self._obs(), self._info()
+
+    def step(self, action):
+        if self._done:  # stepping a finished episode changes nothing
+            return self._obs(), 0.0, True, False, self._info()
+        action = int(action)
+        invalid = not (0 <= action < self.action_space.n and self.action_masks()[action])
+        rows = torch.zeros(1, dtype=torch.long, device=self._batch.observed.device)
+        chosen = STOP if invalid else action
+        self._batch.apply(rows, torch.tensor([chosen]))
+        rec = self._batch.records[0]
+        reward = 0.0
+        if chosen != STOP:
+            reward = float(step_rewards(rec.ious, rec.rhos, rec.views, False, self.reward_cfg, self.angles_deg)[-1])
+        self._done = chosen == STOP or len(self._batch.settle()) == 0
+        info = self._info()
+        if invalid:
+            info["invalid_action"] = True
+        return self._obs(), reward, self._done, False, info

@@ -1,0 +1,128 @@
+import json
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from activegeo.policy import ActionPolicy, PolicyConfig, sft_loss
+from activegeo.utils.errors import UserError
+
+M, D = 10, 7
+
+
+def _inputs(B=32, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    state = torch.randn(B, D, generator=g)
+    observed = torch.rand(B, M, generator=g) < 0.3
+    available = torch.rand(B, M, generator=g) < 0.8
+    available[:, 0] = True
+    observed[:, 0] = False  # at least one selectable view per row
+    return state, observed, available
+
+
+def _policy(**kw):
+    torch.manual_seed(0)
+    return ActionPolicy(PolicyConfig(state_dim=D, num_views=M, hidden=32, history_dim=8, **kw))
+
+
+def test_joint_distribution_is_normalized_and_masked():
+    pi = _policy()
+    state, observed, available = _inputs()
+    logp = pi.joint_log_probs(state, observed, available)
+    torch.testing.assert_close(logp.logsumexp(-1), torch.zeros(len(state)), atol=1e-5, rtol=0)
+    blocked = observed | ~available
+    assert torch.isinf(logp[:, 1:][blocked]).all()
+    stop_logit, view = pi.logits(state, observed, available)
+    torch.testing.assert_close(logp[:, 0], F.logsigmoid(stop_logit))
+    cont = F.logsigmoid(-stop_logit)[:, None] + F.log_softmax(view, -1)
+    torch.testing.assert_close(logp[:, 1:][~blocked], cont[~blocked])
+
+
+def test_masked_views_are_never_chosen():
+    pi = _policy()
+    state, observed, available = _inputs(B=256)
+    with torch.no_grad():
+        pi.stop_head.bias.fill_(-5.0)  # mostly Continue, so views are really picked
+    g = torch.Generator().manual_seed(3)
+    blocked = torch.cat([torch.zeros(256, 1, dtype=torch.bool), observed | ~available], 1)
+    for greedy in (True, False):
+        for _ in range(20):
+            out = pi.evaluate(state, observed, available, greedy=greedy, generator=g)
+            assert not blocked.gather(1, out.actions[:, None]).any()
+            assert (out.actions > 0).float().mean() > 0.5
+
+
+def test_greedy_rule_and_rescoring_agree_with_sampling():
+    pi = _policy()
+    state, observed, available = _inputs()
+    out = pi.evaluate(state, observed, available, greedy=True)
+    p_stop = torch.sigmoid(out.stop_logit)
+    assert ((out.actions == 0) == (p_stop >= 0.5)).all()
+    cont = out.actions > 0
+    torch.testing.assert_close(out.actions[cont] - 1, out.view_logits[cont].argmax(-1))
+    sampled = pi.evaluate(state, observed, available, generator=torch.Generator().manual_seed(0))
+    rescored = pi.evaluate(state, observed, available, actions=sampled.actions)
+    torch.testing.assert_close(rescored.log_prob, sampled.log_prob)
+    assert (rescored.actions == sampled.actions).all()
+
+
+def test_row_without_selectable_view_must_stop():
+    pi = _policy()
+    state, observed, available = _inputs(B=2)
+    available[1] = False
+    out = pi.evaluate(state, observed, available, generator=torch.Generator().manual_seed(0))
+    assert out.actions[1] == 0 and out.log_prob[1] == 0
+
+
+def test_history_ablation_keeps_the_mask_only():
+    pi = _policy(use_history=False)
+    state, observed, available = _inputs(B=4)
+    other = observed.clone()
+    other[:, 1] = ~other[:, 1]
+    _, a = pi.logits(state, observed, available)
+    _, b = pi.logits(state, other, available)
+    both = ~torch.isinf(a) & ~torch.isinf(b)
+    torch.testing.assert_close(a[both], b[both])
+    with_history = _policy()
+    _, a = with_history.logits(state, observed, available)
+    _, b = with_history.logits(state, other, available)
+    both = ~torch.isinf(a) & ~torch.isinf(b)
+    assert not torch.allclose(a[both], b[both])
+
+
+def test_sft_loss_is_bce_plus_masked_ce():
+    pi = _policy()
+    state, observed, available = _inputs(B=6)
+    actions = torch.tensor([0, 1, 0, 1, 1, 0])
+    loss, parts = sft_loss(pi, state, observed, available, actions)
+    stop_logit, view = pi.logits(state, observed, available)
+    bce = F.binary_cross_entropy_with_logits(stop_logit, (actions == 0).float())
+    ce = F.cross_entropy(view[actions > 0], actions[actions > 0] - 1)
+    torch.testing.assert_close(loss, bce + ce)
+    assert parts["bce"] == pytest.approx(float(bce.detach()))
+    loss.backward()
+    assert pi.view_head.weight.grad.abs().sum() > 0
+
+
+def test_save_load_roundtrip_and_bad_config(tmp_path):
+    pi = _policy(use_history=False)
+    pi.save(tmp_path / "run")
+    back = ActionPolicy.load(tmp_path / "run")
+    assert back.cfg == pi.cfg
+    state, observed, available = _inputs()
+    torch.testing.assert_close(
+        back.joint_log_probs(state, observed, available), pi.joint_log_probs(state, observed, available)
+    )
+    weights = tmp_path / "run" / "model.safetensors"
+    weights.write_bytes(weights.read_bytes()[:-8])
+    with pytest.raises(UserError, match=r"model\.safetensors"):
+        ActionPolicy.load(tmp_path / "run")
+    (tmp_path / "run" / "config.json").write_text(json.dumps({"format": "other"}))
+    with pytest.raises(UserError, match=r"config\.json"):
+        ActionPolicy.load(tmp_path / "run")
+
+
+def test_default_size_is_small():
+    pi = ActionPolicy(PolicyConfig(state_dim=261))
+    n = sum(p.numel() for p in pi.parameters())
+    assert 50_000 < n < 800_000

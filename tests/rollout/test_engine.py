@@ -1,0 +1,163 @@
+import copy
+
+import pytest
+import torch
+
+from activegeo.eval.metrics import summarize
+from activegeo.geometry import boxes as bx
+from activegeo.policy import ActionPolicy, PolicyConfig
+from activegeo.rollout.engine import EpisodeSpec, run_episodes
+from activegeo.rollout.policies import FixedKPolicy, LearnedPolicy, OraclePolicy, RandomPolicy
+
+from .fakes import FakeCache, FakeLocalizer, FakePrompt, FakeSceneFeatures, box_tokens, random_world
+
+SAT = 64
+
+
+class AlwaysFirst:
+    """Continue to the lowest selectable id, forever."""
+
+    def decide(self, ctx):
+        return (ctx.available & ~ctx.observed).float().argmax(1) + 1
+
+
+def _learned(loc, M, seed=0, stop_bias=-1.0):
+    torch.manual_seed(seed)
+    pi = ActionPolicy(PolicyConfig(state_dim=loc.state_dim, num_views=M, hidden=32, history_dim=8))
+    with torch.no_grad():
+        pi.stop_head.bias.fill_(stop_bias)
+    return pi
+
+
+def _metrics(records):
+    return summarize([r.final_iou for r in records], [r.num_views for r in records])
+
+
+def test_seven_observation_limit_and_no_decision_after_the_last():
+    loc, cache, eps, prompt = random_world(num_scenes=2, num_views=10)
+    for rec in run_episodes(loc, cache, eps, prompt, AlwaysFirst(), SAT):
+        assert rec.num_views == 7 and len(set(rec.views)) == 7
+        assert rec.stop_reason == "limit"
+        assert [d.step for d in rec.decisions] == [1, 2, 3, 4, 5, 6]
+        assert len(rec.ious) == len(rec.boxes) == 7
+
+
+def test_episode_ends_when_no_view_is_left():
+    loc, cache, eps, prompt = random_world(num_scenes=2, num_views=5, unavailable={0: [2, 4]})
+    for rec in run_episodes(loc, cache, eps, prompt, AlwaysFirst(), SAT):
+        expected = 3 if rec.scene == "s000" else 5
+        assert rec.num_views == expected and rec.stop_reason == "no_views_left"
+        assert len(rec.decisions) == expected - 1
+        if rec.scene == "s000":
+            assert not {2, 4} & set(rec.views)
+
+
+def test_records_hold_pixel_boxes_ious_and_rescorable_log_probs():
+    loc, cache, eps, prompt = random_world()
+    pi = _learned(loc, 10)
+    records = run_episodes(loc, cache, eps, prompt, LearnedPolicy(pi, greedy=False, generator=torch.Generator().manual_seed(0)), SAT)
+    assert any(r.num_views > 1 for r in records)
+    for rec, ep in zip(records, eps, strict=True):
+        assert rec.views[0] == ep.initial_view and rec.episode == ep.episode
+        gt = torch.tensor(ep.gt_box, dtype=torch.float64)
+        for box, u in zip(rec.boxes, rec.ious, strict=True):
+            assert bx.is_inside(torch.tensor(box), SAT, SAT)
+            assert u == pytest.approx(float(bx.iou(torch.tensor(box, dtype=torch.float64), gt)))
+        for d in rec.decisions:
+            again = pi.evaluate(d.state[None], d.observed[None], d.available[None], actions=torch.tensor([d.action]))
+            assert float(again.log_prob.detach()) == pytest.approx(d.log_prob, abs=1e-5)
+        row = rec.to_json()
+        assert row["final_iou"] == rec.ious[-1] and row["actions"] == [d.action for d in rec.decisions]
+
+
+@pytest.mark.parametrize("make_policy", ["learned", "oracle", "random", "fixed"])
+def test_batched_and_one_at_a_time_agree(make_policy):
+    loc, cache, eps, prompt = random_world(num_scenes=8, episodes_per_scene=3)
+    policy = {
+        "learned": lambda: LearnedPolicy(_learned(loc, 10)),
+        "oracle": lambda: OraclePolicy(),
+        "random": lambda: RandomPolicy(seed=3),
+        "fixed": lambda: FixedKPolicy("random"),
+    }[make_policy]()
+    batched = run_episodes(loc, cache, eps, prompt, policy, SAT, batch_size=64)
+    single = run_episodes(loc, cache, eps, prompt, policy, SAT, batch_size=1)
+    pairs = [(a.action, b.action) for ra, rb in zip(batched, single, strict=True) for a, b in zip(ra.decisions, rb.decisions, strict=False)]
+    same = sum(a == b for a, b in pairs) / len(pairs)
+    assert same >= 0.999
+    mb, ms = _metrics(batched), _metrics(single)
+    for k in ("miou", "acc25", "acc50", "avg_views"):
+        assert abs(mb[k] - ms[k]) <= 1e-3
+
+
+def test_unseen_view_features_do_not_change_learned_actions():
+    loc, cache, eps, prompt = random_world(num_scenes=6, episodes_per_scene=1)
+    policy = LearnedPolicy(_learned(loc, 10, stop_bias=-0.5))
+    before = run_episodes(loc, cache, eps, prompt, policy, SAT)
+    assert sum(r.num_views for r in before) > len(before)
+    changed = copy.deepcopy(cache)
+    for rec in before:
+        feats = changed.scenes[rec.scene]
+        unseen = [v for v in range(1, 11) if v not in rec.views]
+        g = torch.Generator().manual_seed(99)
+        feats.views[[v - 1 for v in unseen]] = torch.randn(len(unseen), *feats.views.shape[1:], generator=g) * 10
+    after = run_episodes(loc, changed, eps, prompt, policy, SAT)
+    for a, b in zip(before, after, strict=True):
+        assert [d.action for d in a.decisions] == [d.action for d in b.decisions]
+        assert a.views == b.views and a.boxes == b.boxes
+
+
+def _scripted_world(view_boxes, gt_cxcywh, initial_view=1):
+    """One scene whose view v makes the scripted localizer predict ``view_boxes[v - 1]``."""
+    M = len(view_boxes)
+    views = torch.stack([box_tokens(b) for b in view_boxes])
+    cache = FakeCache({"s": FakeSceneFeatures(torch.zeros(4, 8), views, torch.ones(M, dtype=torch.bool))})
+    gt = bx.cxcywh_to_xyxy(torch.tensor(gt_cxcywh, dtype=torch.float64)) * SAT
+    ep = EpisodeSpec(0, "s", initial_view, tuple(float(x) for x in gt))
+    prompt = FakePrompt(torch.zeros(1, 2), torch.zeros(1, 4))
+    return FakeLocalizer(scripted=True), cache, [ep], prompt
+
+
+def test_oracle_takes_the_best_view_then_stops_above_the_iou_threshold():
+    gt = (0.5, 0.5, 0.2, 0.2)
+    off = [(0.5 + 0.05 * (v % 3 + 1), 0.5, 0.2, 0.2) for v in range(8)]  # partly overlapping boxes
+    off[4] = gt  # view 5: exactly the target
+    loc, cache, eps, prompt = _scripted_world(off, gt)
+    rec = run_episodes(loc, cache, eps, prompt, OraclePolicy(), SAT)[0]
+    assert rec.views == [1, 5] and rec.stop_reason == "policy"
+    assert rec.ious[-1] == pytest.approx(1.0)
+    assert [d.action for d in rec.decisions] == [5, 0]
+
+
+def test_oracle_stops_when_no_gain_beats_the_threshold():
+    gt = (0.5, 0.5, 0.2, 0.2)
+    init = (0.55, 0.5, 0.2, 0.2)  # IoU 0.6
+    slightly = (0.548, 0.5, 0.2, 0.2)  # gain about 0.01 <= 0.015
+    loc, cache, eps, prompt = _scripted_world([init] + [slightly] * 5, gt)
+    rec = run_episodes(loc, cache, eps, prompt, OraclePolicy(), SAT)[0]
+    assert rec.views == [1] and rec.decisions[0].action == 0
+    loose = run_episodes(loc, cache, eps, prompt, OraclePolicy(min_gain=0.005), SAT)[0]
+    assert loose.views[:2] == [1, 2]
+
+
+def test_privileged_context_only_for_privileged_policies():
+    loc, cache, eps, prompt = random_world(num_scenes=1, episodes_per_scene=1)
+    seen = []
+
+    class Spy:
+        def decide(self, ctx):
+            seen.append(ctx.privileged)
+            return torch.zeros(len(ctx.episodes), dtype=torch.long)
+
+    run_episodes(loc, cache, eps, prompt, Spy(), SAT)
+    assert seen == [None]
+
+
+def test_engine_rejects_an_observed_view():
+    loc, cache, eps, prompt = random_world(num_scenes=1, episodes_per_scene=1)
+
+    class Repeat:
+        def decide(self, ctx):
+            return torch.tensor([ctx.history[0][0]])
+
+    with pytest.raises(ValueError, match="observed or unavailable"):
+        run_episodes(loc, cache, eps, prompt, Repeat(), SAT)
