@@ -1,0 +1,76 @@
+"""Policy names of ``activegeo eval --policy`` -> engine policy objects (SPEC §10).
+
+``passive``, ``fixed-k`` (with ``k`` in 1..4 or ``random``), ``random``, ``best-order``
+(one state-independent order chosen on train), ``oracle`` (greedy, uses ground truth: a
+reference, never a method), or the path of a trained policy run (SFT or GRPO).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from activegeo.data.dataset import GeoDataset
+from activegeo.models.feature_cache import FeatureCache
+from activegeo.policy.policy import ActionPolicy
+from activegeo.rollout.policies import (
+    FixedKPolicy,
+    LearnedPolicy,
+    OraclePolicy,
+    PassivePolicy,
+    RandomPolicy,
+    choose_best_order,
+)
+from activegeo.train.common import model_dir
+from activegeo.utils.errors import UserError
+
+BUILTIN = ("passive", "fixed-k", "random", "best-order", "oracle")
+BEST_ORDER_TRAIN_EPISODES = 1000
+
+
+def parse_k(k: str | int) -> int | str:
+    if str(k) == "random":
+        return "random"
+    try:
+        value = int(k)
+    except ValueError:
+        raise UserError(f"--k must be 1..4 or 'random' (got {k!r})") from None
+    if not 1 <= value <= 7:
+        raise UserError(f"--k must be 1..7 or 'random' (got {k!r})")
+    return value
+
+
+def make_policy(name: str, loc=None, tokenizer=None, data_root: str | Path | None = None,
+                k: str | int = 2, seed: int = 0, prompt: str = "P+B+L",
+                oracle_stop_iou: float = 0.70, oracle_min_gain: float = 0.015):
+    """-> (engine policy, description dict for metrics.json)."""
+    if name == "passive":
+        return PassivePolicy(), {"policy": "passive"}
+    if name == "fixed-k":
+        kk = parse_k(k)
+        return FixedKPolicy(kk), {"policy": f"fixed-{kk}", "k": kk}
+    if name == "random":
+        return RandomPolicy(seed=seed), {"policy": "random"}
+    if name == "oracle":
+        return (OraclePolicy(oracle_stop_iou, oracle_min_gain),
+                {"policy": "oracle", "stop_iou": oracle_stop_iou, "min_gain": oracle_min_gain})
+    if name == "best-order":
+        return _best_order(loc, tokenizer, data_root, prompt)
+    run = Path(name)
+    if not run.is_dir():
+        raise UserError(f"--policy must be one of {', '.join(BUILTIN)} or a policy run folder", name)
+    policy = ActionPolicy.load(model_dir(run)).eval()
+    return LearnedPolicy(policy, greedy=True), {"policy": str(run), "learned": True}
+
+
+def _best_order(loc, tokenizer, data_root, prompt):
+    """Choose the order on (a seeded subset of) the train split, never on the reported split."""
+    from activegeo.eval.run import episode_specs, prompt_batch, subsample
+
+    train = GeoDataset(data_root, "train")
+    eps = subsample(train.episodes, BEST_ORDER_TRAIN_EPISODES)
+    cache = FeatureCache(loc, train, next(loc.parameters()).device)
+    sat_px = int(train.load_satellite(eps[0].scene).shape[1])
+    best = choose_best_order(loc, cache, episode_specs(train, eps),
+                             prompt_batch(train, eps, tokenizer, prompt), sat_px)
+    return best.policy(), {"policy": "best-order", "order": best.order, "num_views": best.num_views,
+                           "train_miou_by_views": best.miou_by_views}

@@ -1,0 +1,101 @@
+"""Evaluation runner: a policy x split x prompt setting -> ``metrics.json`` + per-episode JSONL.
+
+All policies go through the one episode engine (``activegeo.rollout.engine``), batched over
+episodes; ``batch_size=1`` gives the one-episode-at-a-time loop that SPEC §10 compares with.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from activegeo.data.dataset import Episode, GeoDataset
+from activegeo.eval.metrics import summarize, view_histograms
+from activegeo.models.feature_cache import FeatureCache
+from activegeo.models.prompt_encoder import PromptBatch, make_prompt_batch, parse_prompt_spec
+from activegeo.rollout.engine import EpisodeRecord, EpisodeSpec, run_episodes
+from activegeo.utils.io import atomic_write_json, atomic_write_jsonl
+
+TEST_PROMPTS = ("P", "B", "L", "P+B", "P+L", "B+L", "P+B+L")
+ZEROSHOT_PROMPTS = ("P", "B", "P+B")
+
+
+def episode_specs(ds: GeoDataset, episodes: Sequence[Episode]) -> list[EpisodeSpec]:
+    """Dataset episodes -> engine specs with the satellite ground truth (xyxy pixels)."""
+    return [EpisodeSpec(e.episode, e.scene, e.initial_view,
+                        tuple(float(v) for v in ds.target(e.scene, e.target).sat_box))
+            for e in episodes]
+
+
+def prompt_batch(ds: GeoDataset, episodes: Sequence[Episode], tokenizer, prompt) -> PromptBatch:
+    """PromptBatch of ``episodes`` with the parts of ``prompt`` (one spec or one per episode)."""
+    uav_px = int(ds.load_view(episodes[0].scene, episodes[0].initial_view).shape[1])
+    return make_prompt_batch(list(episodes), uav_px, tokenizer, prompt)
+
+
+def subsample(episodes: Sequence[Episode], max_episodes: int | None, seed: int = 0) -> list[Episode]:
+    """At most ``max_episodes`` episodes, a seeded random subset kept in file order."""
+    if max_episodes is None or len(episodes) <= max_episodes:
+        return list(episodes)
+    keep = np.sort(np.random.default_rng(seed).choice(len(episodes), max_episodes, replace=False))
+    return [episodes[i] for i in keep]
+
+
+def miou_by_step(records: Sequence[EpisodeRecord], max_steps: int = 7) -> list[float | None]:
+    """Mean IoU after observation s (s = 1..max_steps) over the episodes that got there."""
+    out = []
+    for s in range(max_steps):
+        vals = [r.ious[s] for r in records if len(r.ious) > s]
+        out.append(float(np.mean(vals)) if vals else None)
+    return out
+
+
+def evaluate(loc, tokenizer, ds: GeoDataset, policy, prompt: str = "P+B+L",
+             cache: FeatureCache | None = None, batch_size: int = 256,
+             max_episodes: int | None = None, episodes: Sequence[Episode] | None = None):
+    """Run ``policy`` on the episodes of ``ds`` -> (metrics dict, records).
+
+    Metrics: ``episodes``, ``miou``, ``miou_se``, ``acc25``, ``acc50``, ``avg_views``,
+    ``miou_by_step``, ``view_histograms`` ({step: shares over viewpoints 1..M}),
+    ``stop_reasons`` (counts).
+    """
+    parse_prompt_spec(prompt)
+    eps = subsample(ds.episodes if episodes is None else episodes, max_episodes)
+    cache = cache or FeatureCache(loc, ds, next(loc.parameters()).device)
+    specs = episode_specs(ds, eps)
+    batch = prompt_batch(ds, eps, tokenizer, prompt)
+    sat_px = int(ds.load_satellite(eps[0].scene).shape[1])
+    with torch.no_grad():
+        records = run_episodes(loc, cache, specs, batch, policy, sat_px, batch_size=batch_size)
+    metrics = summarize([r.final_iou for r in records], [r.num_views for r in records])
+    metrics["miou_by_step"] = miou_by_step(records)
+    metrics["view_histograms"] = {str(k): v for k, v in
+                                  view_histograms([r.views for r in records], ds.num_views).items()}
+    reasons: dict[str, int] = {}
+    for r in records:
+        reasons[r.stop_reason] = reasons.get(r.stop_reason, 0) + 1
+    metrics["stop_reasons"] = reasons
+    return metrics, records
+
+
+def write_results(out: str | Path, metrics: dict, records: Sequence[EpisodeRecord], config: dict) -> Path:
+    """``metrics.json`` (with the resolved config), ``episodes.jsonl`` and ``eval_config.json``."""
+    out = Path(out)
+    atomic_write_jsonl(out / "episodes.jsonl", [r.to_json() for r in records])
+    atomic_write_json(out / "eval_config.json", _plain(config))
+    atomic_write_json(out / "metrics.json", {**metrics, "config": _plain(config)})
+    return out / "metrics.json"
+
+
+def _plain(obj):
+    if dataclasses.is_dataclass(obj):
+        obj = dataclasses.asdict(obj)
+    if isinstance(obj, dict):
+        return {str(k): _plain(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_plain(v) for v in obj]
+    return str(obj) if isinstance(obj, Path) else obj
