@@ -1,0 +1,67 @@
+"""The engine and env on the real Localizer + FeatureCache at tiny sizes."""
+
+import torch
+from gymnasium.utils.env_checker import check_env
+
+from activegeo.env import ActiveGeoEnv
+from activegeo.models.feature_cache import FeatureCache
+from activegeo.policy import ActionPolicy, PolicyConfig
+from activegeo.rollout.engine import EpisodeSpec, run_episodes
+from activegeo.rollout.policies import LearnedPolicy, OraclePolicy
+from models.helpers import TINY, MemoryReader, random_prompt, tiny_localizer
+
+M, SAT = 6, TINY["sat_px"]
+
+
+def _world(n_scenes=4, per_scene=3):
+    loc = tiny_localizer().eval()
+    scenes = [f"s{i}" for i in range(n_scenes)]
+    reader = MemoryReader(scenes, num_views=M, unavailable={"s1": [4]})
+    cache = FeatureCache(loc, reader, "cpu")
+    g = torch.Generator().manual_seed(0)
+    eps = []
+    for s in scenes:
+        for _ in range(per_scene):
+            xy = torch.rand(2, generator=g) * (SAT - 16)
+            eps.append(EpisodeSpec(len(eps), s, 1 + len(eps) % 3, tuple(float(v) for v in (*xy, *(xy + 14)))))
+    return loc, cache, eps, random_prompt(len(eps))
+
+
+def _policy(loc):
+    torch.manual_seed(1)
+    pi = ActionPolicy(PolicyConfig(state_dim=loc.state_dim, num_views=M, hidden=32))
+    with torch.no_grad():
+        pi.stop_head.bias.fill_(-1.0)
+    return pi
+
+
+def test_batched_equals_sequential_with_the_real_localizer():
+    loc, cache, eps, prompt = _world()
+    for policy in (LearnedPolicy(_policy(loc)), OraclePolicy(stop_iou=0.99, min_gain=-1.0)):
+        a = run_episodes(loc, cache, eps, prompt, policy, SAT, batch_size=32)
+        b = run_episodes(loc, cache, eps, prompt, policy, SAT, batch_size=1)
+        assert sum(r.num_views for r in a) > len(a)
+        for x, y in zip(a, b, strict=True):
+            assert x.views == y.views
+            assert abs(x.final_iou - y.final_iou) < 1e-4
+            if x.scene == "s1":
+                assert 4 not in x.views
+
+
+def test_unseen_views_stay_private_with_the_real_localizer():
+    loc, cache, eps, prompt = _world(n_scenes=3, per_scene=1)
+    policy = LearnedPolicy(_policy(loc))
+    before = run_episodes(loc, cache, eps, prompt, policy, SAT)
+    for rec in before:
+        feats = cache.get(rec.scene)
+        for v in set(range(1, M + 1)) - set(rec.views):
+            feats.views[v - 1] = torch.randn_like(feats.views[v - 1]) * 5
+    after = run_episodes(loc, cache, eps, prompt, policy, SAT)
+    for x, y in zip(before, after, strict=True):
+        assert [d.action for d in x.decisions] == [d.action for d in y.decisions]
+        assert x.boxes == y.boxes
+
+
+def test_env_checker_with_the_real_localizer():
+    loc, cache, eps, prompt = _world(n_scenes=2, per_scene=1)
+    check_env(ActiveGeoEnv(loc, cache, eps, prompt, SAT), skip_render_check=True)
