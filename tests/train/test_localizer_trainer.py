@@ -1,0 +1,125 @@
+"""The localizer trainer on the tiny preset: loss falls, resume is exact, DDP runs."""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+import activegeo.train.localizer as trainer
+from activegeo.train.common import latest_checkpoint
+from activegeo.train.localizer import LocalizerTrainConfig, schedule, train_localizer
+from activegeo.utils.errors import UserError
+
+
+def _cfg(data, out, stage="single", **kw):
+    return LocalizerTrainConfig(data=str(data), out=str(out), stage=stage,
+                                **{**schedule("tiny", stage), **kw})
+
+
+def _weights(run):
+    return load_file(str(latest_checkpoint(Path(run))[0] / "model.safetensors"))
+
+
+def _losses(run):
+    rows = [json.loads(line) for line in (Path(run) / "log.jsonl").read_text().splitlines()]
+    return [r["losses/loss"] for r in rows]
+
+
+@pytest.fixture(scope="module")
+def base_run(tiny_dataset, tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs") / "base"
+    train_localizer(_cfg(tiny_dataset, out, steps=60, log_every=5, checkpoint_every=30), progress=False)
+    return out
+
+
+def test_single_view_loss_falls_and_checkpoint_is_published(base_run):
+    losses = _losses(base_run)
+    assert len(losses) == 12
+    assert sum(losses[-3:]) / 3 < sum(losses[:3]) / 3
+    folder, info = latest_checkpoint(base_run)
+    assert info["done"] and info["step"] == 60
+    cfg = json.loads((base_run / "train_config.json").read_text())
+    assert cfg["stage"] == "single" and cfg["model_resolved"]["d"] == 32
+
+
+def test_resume_after_interruption_gives_the_same_weights(tiny_dataset, tmp_path, monkeypatch):
+    full = tmp_path / "full"
+    train_localizer(_cfg(tiny_dataset, full, steps=20, checkpoint_every=10), progress=False)
+
+    real_check = trainer.check_finite
+
+    def crash_at_13(loss, step, run):
+        if step == 13:
+            raise UserError("simulated crash", run)
+        real_check(loss, step, run)
+
+    part = tmp_path / "part"
+    monkeypatch.setattr(trainer, "check_finite", crash_at_13)
+    with pytest.raises(UserError, match="simulated crash"):
+        train_localizer(_cfg(tiny_dataset, part, steps=20, checkpoint_every=10), progress=False)
+    assert latest_checkpoint(part)[1]["step"] == 10
+    monkeypatch.setattr(trainer, "check_finite", real_check)
+    with pytest.raises(UserError, match="pass --resume"):
+        train_localizer(_cfg(tiny_dataset, part, steps=20, checkpoint_every=10), progress=False)
+    train_localizer(_cfg(tiny_dataset, part, steps=20, checkpoint_every=10, resume=True), progress=False)
+    a, b = _weights(full), _weights(part)
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+
+
+def test_multiview_freezes_encoders_and_attn_init(tiny_dataset, base_run, tmp_path):
+    mv = tmp_path / "mv"
+    train_localizer(_cfg(tiny_dataset, mv, "multiview", init=str(base_run), steps=6), progress=False)
+    base, new = _weights(base_run), _weights(mv)
+    frozen = [k for k in base if k.split(".")[0] in ("uav_encoder", "sat_encoder", "prompt_encoder", "attn_init")]
+    assert frozen
+    assert all(torch.equal(base[k], new[k]) for k in frozen)
+    assert not all(torch.equal(base[k], new[k]) for k in base if k.startswith("attn_mv."))
+    assert not all(torch.equal(base[k], new[k]) for k in base if k.startswith("decoder."))
+
+
+def test_multiview_needs_init(tiny_dataset, tmp_path):
+    with pytest.raises(UserError, match="needs --init"):
+        train_localizer(_cfg(tiny_dataset, tmp_path / "x", "multiview"), progress=False)
+
+
+def test_nan_loss_stops_and_keeps_last_good_checkpoint(tiny_dataset, tmp_path, monkeypatch):
+    real = trainer.single_view_loss
+
+    def nan_after_12(out, *a, **kw):
+        terms = real(out, *a, **kw)
+        nan_after_12.calls += 1
+        if nan_after_12.calls > 12:
+            terms["loss"] = terms["loss"] * float("nan")
+        return terms
+
+    nan_after_12.calls = 0
+    monkeypatch.setattr(trainer, "single_view_loss", nan_after_12)
+    run = tmp_path / "nan"
+    with pytest.raises(UserError, match="at step 12"):
+        train_localizer(_cfg(tiny_dataset, run, steps=20, checkpoint_every=10), progress=False)
+    assert latest_checkpoint(run)[1]["step"] == 10
+
+
+@pytest.mark.skipif(shutil.which("torchrun") is None and not Path(sys.executable).with_name("torchrun").exists(),
+                    reason="torchrun not installed")
+def test_two_process_gloo_run(tiny_dataset, tmp_path):
+    torchrun = shutil.which("torchrun") or str(Path(sys.executable).with_name("torchrun"))
+    out = tmp_path / "ddp"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(
+        [torchrun, "--nproc_per_node=2", "--master_port=29731", "-m", "activegeo.cli.main", "train",
+         "localizer", "--data", str(tiny_dataset), "--out", str(out), "--preset", "tiny", "--steps", "4",
+         "--checkpoint-every", "2", "--no-progress"],
+        capture_output=True, text=True, timeout=240, env=env)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert latest_checkpoint(out)[1] == {"step": 4, "dir": "ckpt-0000004", "done": True}
+    cfg = json.loads((out / "train_config.json").read_text())
+    assert cfg["world_size"] == 2
