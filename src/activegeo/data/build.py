@@ -157,6 +157,8 @@ def build_dataset(preset: str | DatasetPreset, out: Path, workers: int = 2, seed
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "manifest.json").unlink(missing_ok=True)  # a stale manifest would claim completeness
+    for tmp in out.rglob(".*.tmp"):  # left by a killed build (atomic writes never finished)
+        tmp.unlink()
     jobs, scenes = [], {}
     for split in SPLITS:
         names = [f"{SCENE_PREFIX[split]}{i:05d}" for i in range(preset.scenes.get(split, 0))]

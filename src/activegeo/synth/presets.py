@@ -13,9 +13,9 @@ SPLITS = ("train", "val", "test", "zeroshot")
 # objects, sand ground, always 2 targets
 SHIFTED = GeneratorConfig(
     palette=("pink", "cyan", "olive", "navy", "maroon", "lime", "beige", "silver"),
-    ground="sand", objects=(16, 30), targets=(2, 2), member_gap_m=(1.5, 9.0),
-    size_scale=1.15, occluder_height_m=(14.0, 34.0), occluder_gap_m=(0.6, 3.0),
-    tree_share=0.2, min_gap_m=0.6,
+    ground="sand", objects=(24, 30), targets=(2, 2), member_gap_m=(1.5, 9.0),
+    size_scale=1.15, occluder_height_m=(16.0, 36.0), occluder_gap_m=(0.3, 2.0),
+    tree_share=0.15, min_gap_m=0.6,
 )
 
 
@@ -39,7 +39,7 @@ class DatasetPreset:
 
 PRESETS: dict[str, DatasetPreset] = {
     p.name: p for p in [
-        DatasetPreset("tiny", {"train": 6, "val": 2, "test": 3, "zeroshot": 3}, 40, 48),
+        DatasetPreset("tiny", {"train": 4, "val": 2, "test": 2, "zeroshot": 2}, 40, 48),
         DatasetPreset("demo", {"train": 2000, "val": 100, "test": 40, "zeroshot": 400}, 64, 128),
         DatasetPreset("paper", {"train": 598, "val": 60, "test": 100, "zeroshot": 858}, 128, 128),
         DatasetPreset("large", {"train": 5000, "val": 100, "test": 100, "zeroshot": 858}, 128, 128),

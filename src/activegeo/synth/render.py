@@ -13,6 +13,7 @@ same polygons drawn into an empty crop, so frame truncation counts as invisible)
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -220,6 +221,12 @@ def _alone_pixels(outline: list[float]) -> int:
     return img.histogram()[1]
 
 
+@functools.lru_cache(maxsize=8)
+def _poses(grid: ViewpointGrid) -> tuple:
+    """Camera poses of a grid, computed once per process."""
+    return tuple(grid.poses())
+
+
 def render_scene(scene: Scene, uav_px: int = 128, sat_px: int = 128,
                  grid: ViewpointGrid | None = None, shadows: bool = True) -> RenderedScene:
     """Render ``scene``: satellite (sat_px) + every viewpoint of ``grid`` (uav_px)."""
@@ -239,7 +246,7 @@ def render_scene(scene: Scene, uav_px: int = 128, sat_px: int = 128,
     top_inks = [ink(c) for c in geo.top_colours]
     sky_ink = ink(SKY)
 
-    poses = grid.poses()
+    poses = _poses(grid)
     pos = np.stack([p.position for p in poses])                 # (M, 3)
     rot = np.stack([p.rotation for p in poses])                 # (M, 3, 3)
     cam = np.einsum("mij,mnj->mni", rot, geo.verts[None] - pos[:, None])   # (M, N, 3)

@@ -50,19 +50,20 @@ class GeneratorConfig:
                                 "purple", "brown", "black", "teal")
     ground: str = "grass"                         # "grass" | "sand" (texture family)
     extent_m: float = 120.0                       # satellite side, metres
-    objects: tuple[int, int] = (12, 30)           # objects per scene, inclusive
+    objects: tuple[int, int] = (22, 30)           # objects per scene, inclusive
     targets: tuple[int, int] = (2, 6)             # targets per scene, inclusive
     groups: tuple[int, int] = (2, 3)              # look-alike groups per scene
     member_gap_m: tuple[float, float] = (2.0, 12.0)  # between bounding circles of members
     group_span_m: float = 30.0                    # max centre distance inside a group
-    far_member_prob: float = 0.6                  # chance of a 5th look-alike far away
+    far_members: tuple[float, ...] = (1.0, 0.3)   # chance of a 5th, 6th look-alike far away
+    central_demotion: float = 0.4                 # see target selection
     central_radius_m: float = 26.0                # group centres inside this radius
     scene_radius_m: float = 48.0                  # every object inside this radius
     size_scale: float = 1.0                       # multiplies target/look-alike sizes
-    occluders_per_member: tuple[int, int] = (2, 3)
-    occluder_height_m: tuple[float, float] = (15.0, 30.0)
-    occluder_gap_m: tuple[float, float] = (0.8, 3.5)
-    tree_share: float = 0.35                      # share of occluders that are trees
+    occluders_per_member: tuple[int, int] = (3, 4)
+    occluder_height_m: tuple[float, float] = (20.0, 36.0)
+    occluder_gap_m: tuple[float, float] = (0.3, 2.5)
+    tree_share: float = 0.25                      # share of occluders that are trees
     roads: tuple[int, int] = (1, 3)
     min_gap_m: float = 0.8                        # between bounding circles
 
@@ -115,6 +116,14 @@ def _footprint(shape: str, centre, size: tuple[float, float], yaw: float) -> np.
     return local @ np.array([[c, s], [-s, c]]) + np.asarray(centre)
 
 
+def prism(index: int, shape: str, colour: str, centre, size: tuple[float, float],
+          height: float, yaw: float = 0.0) -> SceneObject:
+    """A scene object: ``size`` = (side x, side y) for buildings, (radius, radius) otherwise."""
+    radius = math.hypot(*size) / 2 if shape == "building" else size[0]
+    return SceneObject(index, shape, colour, (float(centre[0]), float(centre[1])),
+                       _footprint(shape, centre, size, yaw), float(height), float(radius))
+
+
 class _Layout:
     """Objects placed so far, with rejection sampling against their bounding circles."""
 
@@ -128,12 +137,10 @@ class _Layout:
                    >= radius + o.radius + self.cfg.min_gap_m for o in self.objects)
 
     def add(self, shape, colour, centre, size, height) -> SceneObject | None:
-        radius = math.hypot(*size) / 2 if shape == "building" else size[0]
-        if not self.fits(centre, radius):
+        obj = prism(len(self.objects), shape, colour, centre, size, height,
+                    float(self.rng.uniform(0, math.pi)))
+        if not self.fits(centre, obj.radius):
             return None
-        yaw = float(self.rng.uniform(0, math.pi))
-        obj = SceneObject(len(self.objects), shape, colour, (float(centre[0]), float(centre[1])),
-                          _footprint(shape, centre, size, yaw), float(height), float(radius))
         self.objects.append(obj)
         return obj
 
@@ -164,14 +171,15 @@ def _try_generate(seed: int, cfg: GeneratorConfig, rng: np.random.Generator) -> 
     combos = [(s, c) for s in TARGET_SHAPES for c in cfg.palette]
     picks = rng.choice(len(combos), size=n_groups, replace=False)
     groups: list[list[SceneObject]] = []
+    clusters: list[list[SceneObject]] = []
     for gi in picks:
         shape, colour = combos[gi]
         sc = cfg.size_scale
         if shape == "building":
-            base = (rng.uniform(10, 15) * sc, rng.uniform(10, 15) * sc, rng.uniform(4, 9) * sc)
+            base = (rng.uniform(10, 15) * sc, rng.uniform(10, 15) * sc, rng.uniform(3.5, 8) * sc)
         else:
             r = rng.uniform(5.0, 7.0) * sc
-            base = (r, r, rng.uniform(4, 8) * sc)
+            base = (r, r, rng.uniform(3.5, 7) * sc)
         members: list[SceneObject] = []
         for _ in range(200):
             if len(members) == 4:
@@ -192,10 +200,13 @@ def _try_generate(seed: int, cfg: GeneratorConfig, rng: np.random.Generator) -> 
                 members.append(obj)
         if len(members) < 3:
             return None
-        if rng.random() < cfg.far_member_prob:
+        clusters.append(list(members))  # targets come from here, never the far members
+        for prob in cfg.far_members:
+            if rng.random() >= prob:
+                break
             for _ in range(100):
                 pos = rng.uniform(-1, 1, size=2) * cfg.scene_radius_m
-                if min(math.hypot(*(pos - m.centre)) for m in members) < 30.0:
+                if min(math.hypot(*(pos - m.centre)) for m in members) < cfg.group_span_m:
                     continue
                 size, h = _member_size(shape, base, rng)
                 if (obj := lay.add(shape, colour, pos, size, h)) is not None:
@@ -235,7 +246,16 @@ def _try_generate(seed: int, cfg: GeneratorConfig, rng: np.random.Generator) -> 
     # targets: uniform over group members with a unique text, at least one per group
     n_targets = int(rng.integers(cfg.targets[0], cfg.targets[1] + 1))
     texts: dict[int, str] = {}
-    order = [list(rng.permutation([m.index for m in g])) for g in groups]
+    # the member nearest the scene centre goes to the back of its queue 40% of the time:
+    # selection for a unique text otherwise favours it, and position must not give it away
+    order = []
+    for g in clusters:
+        queue = [int(i) for i in rng.permutation([m.index for m in g])]
+        central = min(g, key=lambda m: math.hypot(*m.centre)).index
+        if rng.random() < cfg.central_demotion:
+            queue.remove(central)
+            queue.append(central)
+        order.append(queue)
     while len(texts) < n_targets and any(order):
         for cand in order:
             if len(texts) >= n_targets or not cand:
