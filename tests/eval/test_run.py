@@ -1,0 +1,91 @@
+"""The evaluation runner on tiny data: batched == one-at-a-time, metrics keys, CLI output."""
+
+import json
+
+import pytest
+import torch
+
+from activegeo.cli.main import main
+from activegeo.data.dataset import GeoDataset
+from activegeo.eval.policies import make_policy
+from activegeo.eval.run import evaluate, miou_by_step, subsample
+from activegeo.models.checkpoint import save_localizer
+from activegeo.models.localizer import build_localizer
+from activegeo.models.tokenizer import WordTokenizer
+from activegeo.train.common import checkpoint_dir, publish_checkpoint
+
+TINY = {"d": 32, "ffn": 64, "num_queries": 4, "decoder_layers": 1, "cnn_widths": [8, 16, 32],
+        "uav_px": 32, "sat_px": 48}
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tiny_dataset):
+    torch.manual_seed(0)
+    train = GeoDataset(tiny_dataset, "train")
+    tok = WordTokenizer.build(t.text for t in train.targets if t.text)
+    sizes = {"uav_px": train.load_view(train.scenes[0], 1).shape[1],
+             "sat_px": train.load_satellite(train.scenes[0]).shape[1]}
+    loc = build_localizer(**{**TINY, **sizes, "vocab_size": tok.vocab_size}).eval()
+    return loc, tok
+
+
+@pytest.mark.parametrize("name,k", [("fixed-k", "random"), ("oracle", 2), ("random", 2)])
+def test_batched_and_one_at_a_time_agree(tiny_dataset, tiny_model, name, k):
+    loc, tok = tiny_model
+    ds = GeoDataset(tiny_dataset, "test")
+    policy, _ = make_policy(name, loc, tok, tiny_dataset, k=k)
+    m_batch, r_batch = evaluate(loc, tok, ds, policy, "P+B+L", batch_size=64, max_episodes=40)
+    m_one, r_one = evaluate(loc, tok, ds, policy, "P+B+L", batch_size=1, max_episodes=40)
+    same = sum(a.views == b.views for a, b in zip(r_batch, r_one, strict=True))
+    assert same / len(r_batch) >= 0.999
+    for key in ("miou", "acc25", "acc50", "avg_views"):
+        assert m_batch[key] == pytest.approx(m_one[key], abs=1e-3)
+
+
+def test_fixed_k_takes_k_views_and_oracle_beats_passive(tiny_dataset, tiny_model):
+    loc, tok = tiny_model
+    ds = GeoDataset(tiny_dataset, "test")
+    for k in (1, 3):
+        policy, desc = make_policy("fixed-k", k=k)
+        m, recs = evaluate(loc, tok, ds, policy, "P+B", max_episodes=30)
+        assert desc["policy"] == f"fixed-{k}"
+        assert all(r.num_views == k for r in recs)
+        assert all(len(set(r.views)) == k for r in recs)
+    passive, _ = evaluate(loc, tok, ds, make_policy("passive")[0], "P+B", max_episodes=30)
+    oracle, recs = evaluate(loc, tok, ds, make_policy("oracle")[0], "P+B", max_episodes=30)
+    assert oracle["miou"] >= passive["miou"]
+    assert all(r.num_views <= 7 for r in recs)
+
+
+def test_miou_by_step_and_subsample():
+    class R:
+        def __init__(self, ious):
+            self.ious = ious
+
+    assert miou_by_step([R([0.2, 0.4]), R([0.4])], max_steps=3) == [pytest.approx(0.3), 0.4, None]
+    eps = list(range(100))
+    sub = subsample(eps, 10, seed=1)
+    assert len(sub) == 10 and sub == sorted(sub) and sub == subsample(eps, 10, seed=1)
+
+
+def test_eval_cli_writes_metrics_and_episodes(tiny_dataset, tiny_model, tmp_path, capsys):
+    loc, tok = tiny_model
+    run = tmp_path / "loc"
+    save_localizer(checkpoint_dir(run, 1), loc, tok)
+    publish_checkpoint(run, 1, done=True)
+    out = tmp_path / "eval"
+    rc = main(["eval", "--localizer", str(run), "--data", str(tiny_dataset), "--split", "zeroshot",
+               "--prompt", "P+B", "--policy", "fixed-k", "--k", "2", "--out", str(out)])
+    assert rc == 0
+    m = json.loads((out / "metrics.json").read_text())
+    for key in ("split", "prompt", "policy", "episodes", "miou", "acc25", "acc50", "avg_views"):
+        assert key in m
+    assert m["split"] == "zeroshot" and m["policy"] == "fixed-2" and m["avg_views"] == 2.0
+    lines = (out / "episodes.jsonl").read_text().splitlines()
+    assert len(lines) == m["episodes"]
+    assert "fixed-2 on zeroshot" in capsys.readouterr().out
+    # text is not part of zero-shot episodes: a text-only prompt is a clear error
+    rc = main(["eval", "--localizer", str(run), "--data", str(tiny_dataset), "--split", "zeroshot",
+               "--prompt", "L", "--out", str(tmp_path / "bad")])
+    assert rc == 2
+    assert not (tmp_path / "bad" / "metrics.json").exists()
