@@ -21,7 +21,6 @@ import hashlib
 import math
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from activegeo.models.backbones import build_image_encoder, build_text_encoder
@@ -29,9 +28,12 @@ from activegeo.models.prompt_encoder import PromptBatch, PromptEncoder
 
 
 class Attention(nn.Module):
-    """Multi-head attention; ``kv`` may have batch 1 (broadcast), ``key_pad`` True = ignore.
+    """Multi-head attention; ``kv`` (Bk, Lk, d) may have Bk = 1 (broadcast, projected once),
+    ``key_pad`` (B, Lk) True = ignore.
 
-    ``k_extra`` / ``v_extra`` (B, Lk, d) are added to the projected keys / values.
+    ``heat`` (B, Lk) with vectors ``k_heat``, ``v_heat`` (d,) acts as if ``heat * k_heat`` and
+    ``heat * v_heat`` were added to the projected keys and values, without building those
+    (B, Lk, d) tensors: the key term becomes a logit bias, the value term a weighted sum.
     """
 
     def __init__(self, d: int, heads: int):
@@ -45,15 +47,21 @@ class Attention(nn.Module):
         b, n, d = x.shape
         return x.view(b, n, self.heads, d // self.heads).transpose(1, 2)
 
-    def forward(self, x, kv, key_pad=None, k_extra=None, v_extra=None):
-        b = x.shape[0]
-        k, v = self.k(kv), self.v(kv)
-        if k_extra is not None:
-            k, v = k + k_extra, v + v_extra
-        q = self._split(self.q(x))
-        k, v = self._split(k).expand(b, -1, -1, -1), self._split(v).expand(b, -1, -1, -1)
-        mask = None if key_pad is None else ~key_pad[:, None, None, :]
-        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+    def forward(self, x, kv, key_pad=None, heat=None, k_heat=None, v_heat=None):
+        h, dh = self.heads, x.shape[-1] // self.heads
+        q = self._split(self.q(x)) / math.sqrt(dh)  # (B, h, Lq, dh)
+        k, v = self._split(self.k(kv)), self._split(self.v(kv))  # (Bk, h, Lk, dh)
+        shared = k.shape[0] == 1 and q.shape[0] > 1
+        # one shared kv: einsum folds the batch into the rows instead of copying kv B times
+        logits = torch.einsum("bhqd,hkd->bhqk", q, k[0]) if shared else q @ k.transpose(-1, -2)
+        if heat is not None:
+            logits = logits + (q @ k_heat.view(h, dh, 1)) * heat[:, None, None, :]
+        if key_pad is not None:
+            logits = logits.masked_fill(key_pad[:, None, None, :], float("-inf"))
+        p = torch.softmax(logits, dim=-1)
+        out = torch.einsum("bhqk,hkd->bhqd", p, v[0]) if shared else p @ v
+        if heat is not None:
+            out = out + (p @ heat[:, None, :, None]) * v_heat.view(1, h, 1, dh)
         return self.o(out.transpose(1, 2).reshape(x.shape))
 
 
@@ -93,8 +101,7 @@ class DecoderLayer(nn.Module):
         ctx = torch.cat([h, q_tokens], dim=1)
         pad = torch.cat([prompt_pad.new_zeros(h.shape[:2]), prompt_pad], dim=1)
         h = self.norms[0](h + self.self_attn(h, ctx, pad))
-        extra = heat[..., None]
-        h = self.norms[1](h + self.cross_attn(h, sat, None, extra * self.k_heat, extra * self.v_heat))
+        h = self.norms[1](h + self.cross_attn(h, sat, None, heat, self.k_heat, self.v_heat))
         return self.norms[2](h + self.ffn(h))
 
 
