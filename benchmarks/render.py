@@ -3,7 +3,7 @@
     PYTHONPATH=src python benchmarks/render.py [--scenes 20] [--px 128]
 
 Scene generation is timed apart from rendering; the last line is the figure to quote
-(render seconds per scene).
+(render seconds per scene, alone on the line).
 """
 
 from __future__ import annotations
@@ -33,7 +33,8 @@ def main() -> None:
     t2 = time.perf_counter()
     print(f"scenes: {args.scenes}, image px: {args.px}")
     print(f"generate: {(t1 - t0) / args.scenes:.4f} s/scene")
-    print(f"render (satellite + 54 views + id buffers): {(t2 - t1) / args.scenes:.4f} s/scene")
+    print("render (satellite + 54 views + id buffers), s/scene:")
+    print(f"{(t2 - t1) / args.scenes:.4f}")
 
 
 if __name__ == "__main__":
