@@ -9,7 +9,6 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import pytest
 from PIL import Image
 
 # the hand-written dataset writer lives beside the reader tests
@@ -95,10 +94,12 @@ def test_stats_table_format():
     ]
 
 
-def test_build_rejects_unknown_preset(capsys):
-    pytest.importorskip("activegeo.synth.presets")
-    assert main(["data", "build", "--preset", "huge", "--out", "unused"]) == 2
-    assert "unknown preset 'huge'" in capsys.readouterr().err
+def test_build_rejects_bad_flags(tmp_path, capsys):
+    assert main(["data", "build", "--preset", "huge", "--out", str(tmp_path / "x")]) == 2
+    assert capsys.readouterr().err.startswith("activegeo: error: unknown preset 'huge' (have: tiny")
+    assert main(["data", "build", "--preset", "tiny", "--out", str(tmp_path / "x"), "--workers", "0"]) == 2
+    assert capsys.readouterr().err == "activegeo: error: --workers must be at least 1, got 0\n"
+    assert not (tmp_path / "x").exists()
 
 
 def test_stats_json_on_tiny(tiny_dataset, capsys):

@@ -128,6 +128,8 @@ BAD_ANNOTATIONS = [
     (_edit_target("views", [None] * 53), "annotations.jsonl:2: 'views' must be a list of 54"),
     (_edit_target("visibility", [0.5] * 53 + [1.5]), "annotations.jsonl:2: visibility of view 54 outside 0..1"),
     (_edit_target("points", [[99.0, 1.0]] * 54), r"annotations.jsonl:2: point of view 1 .* outside the 16x16 view"),
+    (_edit_target("visibility", [float("nan")] * 54), "annotations.jsonl:2: visibility of view 1 outside 0..1"),
+    (_edit_target("sat_box", [True, 4, 12, 12]), r"annotations.jsonl:2: 'sat_box' must be \[x0, y0, x1, y1\]"),
     (_edit_target("target", "one"), "annotations.jsonl:2: 'target' must be a non-negative integer"),
     (_edit_target("scene", "s99999"), "annotations.jsonl:2: unknown scene 's99999'"),
     (_edit_target("scene", "../s00000"), "annotations.jsonl:2: scene: path '../s00000' contains '..'"),
@@ -154,7 +156,7 @@ BAD_EPISODES = [
     (_edit_target("target", 7, line=3), "episodes.jsonl:3: unknown target 7 of scene 's00001'"),
     (_edit_target("initial_view", 55, line=3), "episodes.jsonl:3: 'initial_view' must be a view id in 1..54"),
     (_edit_target("box", [6, 6, 30, 10], line=3), "episodes.jsonl:3: box .* inside the 16x16 view"),
-    (_edit_target("point", [-1, 3], line=3), r"episodes.jsonl:3: point \[-1, 3\] is outside"),
+    (_edit_target("point", [-1, 3], line=3), r"episodes.jsonl:3: point \[-1.0, 3.0\] is outside the 16x16 view"),
     (_edit_target("text", 5, line=3), "episodes.jsonl:3: 'text' must be a string"),
 ]
 

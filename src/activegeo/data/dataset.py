@@ -12,7 +12,6 @@ initial view.
 
 from __future__ import annotations
 
-import math
 import os
 import re
 from collections.abc import Callable
@@ -79,8 +78,7 @@ def _is_int(x) -> bool:
     return isinstance(x, int) and not isinstance(x, bool)
 
 
-def _is_num(x) -> bool:
-    return (isinstance(x, (int, float)) and not isinstance(x, bool)) and math.isfinite(x)
+_NUMBER_TYPES = frozenset((int, float))  # exact types: bool is not a number; finiteness is checked later
 
 
 def _get(row: dict, key: str, check: Callable[[object], bool], what: str, required=True):
@@ -95,11 +93,37 @@ def _get(row: dict, key: str, check: Callable[[object], bool], what: str, requir
 
 
 def _numbers(n: int) -> Callable[[object], bool]:
-    return lambda v: isinstance(v, list) and len(v) == n and all(_is_num(x) for x in v)
+    return lambda v: type(v) is list and len(v) == n and all(type(x) in _NUMBER_TYPES for x in v)
 
 
-def _list_of(m: int, item: Callable[[object], bool]) -> Callable[[object], bool]:
-    return lambda v: isinstance(v, list) and len(v) == m and all(x is None or item(x) for x in v)
+def _list_of_numbers(m: int) -> Callable[[object], bool]:
+    return _numbers(m)
+
+
+def _list_of_optional(m: int, n: int) -> Callable[[object], bool]:
+    """A list of ``m`` entries, each null or a list of ``n`` numbers."""
+
+    def check(v) -> bool:
+        if type(v) is not list or len(v) != m:
+            return False
+        items = [x for x in v if x is not None]
+        return all(type(x) is list and len(x) == n for x in items) and all(
+            type(c) in _NUMBER_TYPES for x in items for c in x)
+
+    return check
+
+
+def _optional_array(items: list, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """List of null / n-number lists -> (len, n) float64 (NaN where null) and the present mask."""
+    present = np.array([x is not None for x in items], dtype=np.bool_)
+    arr = np.full((len(items), n), np.nan)
+    if present.any():
+        arr[present] = [x for x in items if x is not None]
+    return arr, present
+
+
+def _size(wh) -> str:
+    return f"{int(wh[0])}x{int(wh[1])}"
 
 
 def check_name(name: str) -> str | None:
@@ -137,17 +161,16 @@ def find_image(folder: Path, stem: str) -> Path | None:
     return None
 
 
-def list_views(folder: Path) -> dict[int, Path]:
-    """View id -> file for University-1652-style ``image-NN.{png,jpg,jpeg}`` files in ``folder``."""
-    found: dict[int, Path] = {}
+def list_views(folder: Path) -> dict[int, str]:
+    """View id -> file name for University-1652-style ``image-NN.{png,jpg,jpeg}`` in ``folder``."""
+    found: dict[int, str] = {}
     for name in os.listdir(folder):
         stem, ext = os.path.splitext(name)
-        match = _VIEW_NAME.fullmatch(stem)
-        if match and ext.lower() in IMAGE_EXTENSIONS:
+        if ext.lower() in IMAGE_EXTENSIONS and (match := _VIEW_NAME.fullmatch(stem)):
             view_id = int(match.group(1))
             if view_id in found:
-                raise UserError(f"two files for view {view_id}: {found[view_id].name}, {name}", folder)
-            found[view_id] = folder / name
+                raise UserError(f"two files for view {view_id}: {found[view_id]}, {name}", folder)
+            found[view_id] = name
     return found
 
 
@@ -285,7 +308,7 @@ class GeoDataset:
         self._scene_set = set(self.scenes)
         self._index_files()
         self._rejected: set = set()  # (scene, target) of rejected lines, when collecting
-        self.targets = self._parse_lines(rows, self.split_dir / "annotations.jsonl", self._parse_target)
+        self.targets = self._read_targets(rows)
         self._targets = {}
         for t in self.targets:
             self._targets[(t.scene, t.target)] = t
@@ -315,17 +338,18 @@ class GeoDataset:
         """Find every scene's satellite and view files; build availability masks and sizes."""
         m = self.num_views
         self._sat_path: dict[str, Path | None] = {}
-        self._view_paths: dict[str, dict[int, Path]] = {}
+        self._view_paths: dict[str, dict[int, str]] = {}
         self._available: dict[str, np.ndarray] = {}
         self._sat_wh: dict[str, tuple[int, int] | None] = {}
         self._uav_wh: dict[str, tuple[int, int] | None] = {}
         sp = self.manifest["splits"][self.split] if self.manifest else None
+        root_real = os.path.realpath(self.root) + os.sep
         unavailable = sp.get("unavailable_views", {}) if sp else {}
         for scene in self.scenes:
             sat_dir = self.split_dir / "satellite" / scene
             drone_dir = self.split_dir / "drone" / scene
             for folder in (sat_dir, drone_dir):
-                if folder.exists() and check_relative_path(self.root, str(folder.relative_to(self.root))):
+                if not os.path.realpath(folder).startswith(root_real):
                     self._problem("folder leaves the dataset root (symlink?)", folder)
             sat = find_image(sat_dir, scene)
             self._sat_path[scene] = sat
@@ -355,7 +379,7 @@ class GeoDataset:
                 self._sat_wh[scene] = (sp["image_px"]["satellite"],) * 2
                 self._uav_wh[scene] = (sp["image_px"]["uav"],) * 2
             else:
-                first = next((views[v] for v in sorted(views) if 1 <= v <= m), None)
+                first = next((drone_dir / views[v] for v in sorted(views) if 1 <= v <= m), None)
                 self._sat_wh[scene] = self._header_size(sat)
                 self._uav_wh[scene] = self._header_size(first)
             self._view_paths[scene] = views
@@ -370,16 +394,30 @@ class GeoDataset:
             self._fail(exc)
             return None
 
-    def _parse_lines(self, rows: list[dict], path: Path, parse) -> list:
-        out = []
+    def _parse_lines(self, rows: list[dict], path: Path, parse) -> tuple[list, list[int]]:
+        """Parse each row; a bad one is reported with its line and left out.
+
+        Returns the parsed items and their 1-based line numbers."""
+        out, out_lines = [], []
         lines = _line_numbers(path)
         for i, row in enumerate(rows):
             try:
                 out.append(parse(row))
+                out_lines.append(lines[i])
             except _LineError as exc:
-                self._problem(str(exc), path, lines[i])
-                self._rejected.add((row.get("scene"), row.get("target")))
-        return out
+                self._reject(row, str(exc), path, lines[i])
+        return out, out_lines
+
+    def _reject(self, row: dict, message: str, path: Path, line: int) -> None:
+        self._problem(message, path, line)
+        self._rejected.add((row.get("scene"), row.get("target")))
+
+    def _report_lines(self, problems: dict[int, str], items: list, lines: list[int], path: Path) -> list:
+        """Report flagged items (index -> first problem) in line order; return the others."""
+        for i in sorted(problems):
+            item = items[i]
+            self._reject({"scene": item.scene, "target": item.target}, problems[i], path, lines[i])
+        return [x for i, x in enumerate(items) if i not in problems]
 
     def _check_duplicates(self, items, key, filename: str, what: str) -> None:
         seen = set()
@@ -397,47 +435,83 @@ class GeoDataset:
             raise _LineError(f"unknown scene '{scene}'")
         return scene
 
-    def _parse_target(self, row: dict) -> Target:
+    def _read_targets(self, rows: list[dict]) -> list[Target]:
+        path = self.split_dir / "annotations.jsonl"
+        parsed, lines = self._parse_lines(rows, path, self._parse_target)
+        targets = [p[0] for p in parsed]
+        if self._validate and parsed:
+            targets = self._report_lines(self._check_targets(parsed), targets, lines, path)
+        return targets
+
+    def _parse_target(self, row: dict) -> tuple[Target, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Types and lengths of one line -> (Target, views (M, 4) NaN-filled, present (M,),
+        points (M, 2) NaN-filled, present (M,))."""
         m = self.num_views
         scene = self._scene_of(row)
         target = _get(row, "target", lambda v: _is_int(v) and v >= 0, "a non-negative integer")
-        sat_box = np.asarray(_get(row, "sat_box", _numbers(4), "[x0, y0, x1, y1]"), np.float64)
+        sat_box = np.array(_get(row, "sat_box", _numbers(4), "[x0, y0, x1, y1]"), np.float64)
         text = _get(row, "text", lambda v: isinstance(v, str), "a string", required=False) or ""
-        views = _get(row, "views", _list_of(m, _numbers(4)), f"a list of {m} [cx, cy, w, h] or null")
-        vis = _get(row, "visibility", _list_of(m, _is_num), f"a list of {m} numbers")
-        points = _get(row, "points", _list_of(m, _numbers(2)), f"a list of {m} [x, y] or null")
-        if any(v is None for v in vis):
-            raise _LineError("'visibility' entries may not be null")
+        views = _get(row, "views", _list_of_optional(m, 4), f"a list of {m} [cx, cy, w, h] or null")
+        vis = _get(row, "visibility", _list_of_numbers(m), f"a list of {m} numbers")
+        points = _get(row, "points", _list_of_optional(m, 2), f"a list of {m} [x, y] or null")
         shape = _get(row, "shape", lambda v: isinstance(v, str), "a string", required=False)
         colour = _get(row, "colour", lambda v: isinstance(v, str), "a string", required=False)
-        looks = _get(row, "lookalike_sat_boxes", lambda v: isinstance(v, list) and all(_numbers(4)(b) for b in v),
+        looks = _get(row, "lookalike_sat_boxes", lambda v: type(v) is list and all(_numbers(4)(b) for b in v),
                      "a list of [x0, y0, x1, y1]", required=False)
-        vis = np.asarray(vis, np.float64)
-        looks = np.asarray(looks, np.float64).reshape(-1, 4) if looks is not None else None
-        view_boxes = [None if b is None else np.asarray(b, np.float64) for b in views]
-        if self._validate:
-            self._check_target(scene, sat_box, view_boxes, vis, points, looks)
-        return Target(scene, target, sat_box, text, view_boxes, vis,
-                      [None if p is None else (float(p[0]), float(p[1])) for p in points],
-                      shape, colour, looks)
+        looks = np.array(looks, np.float64).reshape(-1, 4) if looks is not None else None
+        view_arr, view_ok = _optional_array(views, 4)
+        point_arr, point_ok = _optional_array(points, 2)
+        t = Target(scene, target, sat_box, text,
+                   [view_arr[i] if ok else None for i, ok in enumerate(view_ok)],
+                   np.array(vis, np.float64),
+                   [(float(p[0]), float(p[1])) if p is not None else None for p in points],
+                   shape, colour, looks)
+        return t, view_arr, view_ok, point_arr, point_ok
 
-    def _check_target(self, scene, sat_box, view_boxes, vis, points, looks) -> None:
-        sat_wh = self._sat_wh.get(scene)
-        if sat_wh is not None:
-            if not is_inside(sat_box, *sat_wh):
-                raise _LineError(f"sat_box {sat_box.tolist()} is not a box inside the {sat_wh[0]}x{sat_wh[1]} satellite image")
-            if looks is not None and looks.size and not is_inside(looks, *sat_wh).all():
-                raise _LineError("a lookalike_sat_boxes box is not inside the satellite image")
-        if ((vis < 0) | (vis > 1)).any():
-            raise _LineError(f"visibility of view {int(np.argmax((vis < 0) | (vis > 1))) + 1} outside 0..1")
-        for v, b in enumerate(view_boxes, start=1):
-            if b is not None and not (b[2] >= 0 and b[3] >= 0 and is_inside(cxcywh_to_xyxy(b), 1.0, 1.0)):
-                raise _LineError(f"box of view {v} {b.tolist()} is not a normalized cxcywh box inside the image")
-        uav_wh = self._uav_wh.get(scene)
-        if uav_wh is not None:
-            for v, p in enumerate(points, start=1):
-                if p is not None and not (0 <= p[0] <= uav_wh[0] and 0 <= p[1] <= uav_wh[1]):
-                    raise _LineError(f"point of view {v} {p} is outside the {uav_wh[0]}x{uav_wh[1]} view")
+    def _check_targets(self, parsed: list) -> dict[int, str]:
+        """Ranges of all annotation lines at once -> {index: its first problem}."""
+        targets = [p[0] for p in parsed]
+        nan2 = (np.nan, np.nan)
+        sat_wh = np.array([self._sat_wh.get(t.scene) or nan2 for t in targets], np.float64)
+        uav_wh = np.array([self._uav_wh.get(t.scene) or nan2 for t in targets], np.float64)
+        sat_known, uav_known = np.isfinite(sat_wh[:, 0]), np.isfinite(uav_wh[:, 0])
+        sat = np.stack([t.sat_box for t in targets])
+        vis = np.stack([t.visibility for t in targets])
+        views, view_ok = np.stack([p[1] for p in parsed]), np.stack([p[2] for p in parsed])
+        points, point_ok = np.stack([p[3] for p in parsed]), np.stack([p[4] for p in parsed])
+        problems: dict[int, str] = {}
+
+        def flag(bad: np.ndarray, message: Callable[[int], str]) -> None:
+            for i in np.flatnonzero(bad):
+                problems.setdefault(int(i), message(int(i)))
+
+        inside = is_inside(sat, sat_wh[:, 0], sat_wh[:, 1])
+        flag(~np.isfinite(sat).all(1) | (sat_known & ~inside),
+             lambda i: f"sat_box {sat[i].tolist()} is not a box inside the {_size(sat_wh[i])} satellite image")
+        owner = np.concatenate([np.full(len(t.lookalike_sat_boxes), i) for i, t in enumerate(targets)
+                                if t.lookalike_sat_boxes is not None] or [np.zeros(0, int)])
+        if owner.size:
+            looks = np.concatenate([t.lookalike_sat_boxes for t in targets if t.lookalike_sat_boxes is not None])
+            ok = np.isfinite(looks).all(1) & (~sat_known[owner] | is_inside(looks, *sat_wh[owner].T))
+            bad = np.zeros(len(targets), np.bool_)
+            bad[owner[~ok]] = True
+            flag(bad, lambda i: "a lookalike_sat_boxes box is not inside the satellite image")
+        bad_vis = ~np.isfinite(vis) | (vis < 0) | (vis > 1)
+        flag(bad_vis.any(1), lambda i: f"visibility of view {int(np.argmax(bad_vis[i])) + 1} outside 0..1")
+        box_ok = (np.isfinite(views).all(-1) & (views[..., 2] >= 0) & (views[..., 3] >= 0)
+                  & is_inside(cxcywh_to_xyxy(views), 1.0, 1.0))
+        bad_box = view_ok & ~box_ok
+        flag(bad_box.any(1), lambda i: (f"box of view {int(np.argmax(bad_box[i])) + 1} "
+                                        f"{views[i, np.argmax(bad_box[i])].tolist()} is not a normalized "
+                                        "cxcywh box inside the image"))
+        x, y = points[..., 0], points[..., 1]
+        w, h = uav_wh[:, None, 0], uav_wh[:, None, 1]
+        pt_in = (x >= 0) & (x <= w) & (y >= 0) & (y <= h)
+        bad_pt = point_ok & (~np.isfinite(points).all(-1) | (uav_known[:, None] & ~pt_in))
+        flag(bad_pt.any(1), lambda i: (f"point of view {int(np.argmax(bad_pt[i])) + 1} "
+                                       f"{points[i, np.argmax(bad_pt[i])].tolist()} is outside the "
+                                       f"{_size(uav_wh[i])} view"))
+        return problems
 
     def _read_episodes(self) -> list[Episode]:
         path = self.split_dir / "episodes.jsonl"
@@ -445,7 +519,9 @@ class GeoDataset:
             if self.manifest is not None:
                 self._problem("file is missing", path)
             return []
-        episodes = self._parse_lines(read_jsonl(path), path, self._parse_episode)
+        episodes, lines = self._parse_lines(read_jsonl(path), path, self._parse_episode)
+        if self._validate and episodes:
+            episodes = self._report_lines(self._check_episodes(episodes), episodes, lines, path)
         self._check_duplicates(episodes, lambda e: e.episode, "episodes.jsonl", "episode")
         return episodes
 
@@ -458,21 +534,36 @@ class GeoDataset:
         point = _get(row, "point", _numbers(2), "[x, y]", required=False)
         box = _get(row, "box", _numbers(4), "[x0, y0, x1, y1]", required=False)
         text = _get(row, "text", lambda v: isinstance(v, str), "a string", required=False)
-        box = np.asarray(box, np.float64) if box is not None else None
-        if self._validate:
-            # a target whose own line was rejected is reported there, not again here
-            if (scene, target) not in self._targets and (scene, target) not in self._rejected:
-                raise _LineError(f"unknown target {target} of scene '{scene}'")
-            if not self._available[scene][view - 1]:
-                raise _LineError(f"initial_view {view} is unavailable in scene '{scene}'")
-            uav_wh = self._uav_wh.get(scene)
-            if uav_wh is not None:
-                if point is not None and not (0 <= point[0] <= uav_wh[0] and 0 <= point[1] <= uav_wh[1]):
-                    raise _LineError(f"point {point} is outside the {uav_wh[0]}x{uav_wh[1]} view")
-                if box is not None and not is_inside(box, *uav_wh):
-                    raise _LineError(f"box {box.tolist()} is not a box inside the {uav_wh[0]}x{uav_wh[1]} view")
         return Episode(episode, scene, target, view,
-                       None if point is None else (float(point[0]), float(point[1])), box, text)
+                       None if point is None else (float(point[0]), float(point[1])),
+                       None if box is None else np.array(box, np.float64), text)
+
+    def _check_episodes(self, episodes: list[Episode]) -> dict[int, str]:
+        """References and prompt ranges of all episode lines -> {index: its first problem}."""
+        problems: dict[int, str] = {}
+        for i, e in enumerate(episodes):
+            key = (e.scene, e.target)
+            # a target whose own line was rejected is reported there, not again here
+            if key not in self._targets and key not in self._rejected:
+                problems[i] = f"unknown target {e.target} of scene '{e.scene}'"
+            elif not self._available[e.scene][e.initial_view - 1]:
+                problems[i] = f"initial_view {e.initial_view} is unavailable in scene '{e.scene}'"
+        nan2 = (np.nan, np.nan)
+        uav_wh = np.array([self._uav_wh.get(e.scene) or nan2 for e in episodes], np.float64)
+        known = np.isfinite(uav_wh[:, 0])
+        point = np.array([e.point if e.point is not None else nan2 for e in episodes], np.float64)
+        has_point = np.array([e.point is not None for e in episodes])
+        box = np.array([e.box if e.box is not None else (np.nan,) * 4 for e in episodes], np.float64)
+        has_box = np.array([e.box is not None for e in episodes])
+        pt_in = ((point[:, 0] >= 0) & (point[:, 0] <= uav_wh[:, 0])
+                 & (point[:, 1] >= 0) & (point[:, 1] <= uav_wh[:, 1]))
+        bad_point = has_point & (~np.isfinite(point).all(1) | (known & ~pt_in))
+        bad_box = has_box & (~np.isfinite(box).all(1) | (known & ~is_inside(box, uav_wh[:, 0], uav_wh[:, 1])))
+        for i in np.flatnonzero(bad_point):
+            problems.setdefault(int(i), f"point {list(episodes[i].point)} is outside the {_size(uav_wh[i])} view")
+        for i in np.flatnonzero(bad_box):
+            problems.setdefault(int(i), f"box {box[i].tolist()} is not a box inside the {_size(uav_wh[i])} view")
+        return problems
 
     # -- public API ---------------------------------------------------------------------
     def _known(self, scene: str) -> None:
@@ -506,7 +597,7 @@ class GeoDataset:
             raise UserError(f"view id {view_id} outside 1..{self.num_views}", self.split_dir / "drone" / scene)
         if not self._available[scene][view_id - 1]:
             raise UserError(f"view {view_id} of scene '{scene}' is unavailable", self.split_dir / "drone" / scene)
-        return self._view_paths[scene][view_id]
+        return self.split_dir / "drone" / scene / self._view_paths[scene][view_id]
 
     def load_satellite(self, scene: str) -> np.ndarray:
         """-> np.uint8 (S, S, 3) RGB."""
