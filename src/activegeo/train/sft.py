@@ -1,0 +1,264 @@
+"""Supervised fine-tuning of the action policy on oracle decisions (SPEC §8):
+``activegeo train sft``.
+
+L_SFT = BCE(stop) + masked CE(view) (:func:`activegeo.policy.policy.sft_loss`) over every
+decision of an oracle run; AdamW with warm-up + cosine over the epochs.  After each epoch
+the greedy policy runs closed-loop on the ``val`` split (never test or zero-shot) and the
+checkpoint with the best val mIoU (ties -> fewer views) is kept in ``<run>/best``.
+
+Run folder: ``ckpt-XXXXXXX/`` (policy weights + optimizer/scheduler/RNG, the last epoch,
+behind ``latest.json``; ``--resume`` continues from it), ``best/`` (the selected policy),
+``train_config.json``, ``log.jsonl`` (``losses/stop_bce``, ``losses/view_ce``,
+``val/miou``, ``val/avg_views``), ``metrics.json`` (val metrics of the selected epoch).
+Batches are a pure function of (seed, epoch, rank), so a resumed run matches the
+uninterrupted one.  Under torchrun each rank takes its share of every epoch's permutation
+and gradients are averaged over ranks; rank 0 saves.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import torch.distributed as dist
+from tqdm import tqdm
+
+from activegeo.data.dataset import Episode, GeoDataset
+from activegeo.models.feature_cache import FeatureCache
+from activegeo.policy.policy import ActionPolicy, PolicyConfig, sft_loss
+from activegeo.rollout.engine import run_episodes
+from activegeo.rollout.policies import LearnedPolicy
+from activegeo.train.common import (
+    CONFIG_FILE,
+    DistContext,
+    ScalarLogger,
+    check_finite,
+    checkpoint_dir,
+    init_distributed,
+    latest_checkpoint,
+    load_training_state,
+    model_dir,
+    publish_checkpoint,
+    save_config,
+    save_training_state,
+    warmup_cosine,
+)
+from activegeo.train.localizer import load_trained_localizer
+from activegeo.train.oracle import (
+    episode_set,
+    load_trajectories,
+    localizer_identity,
+    select_episodes,
+)
+from activegeo.utils.errors import UserError
+from activegeo.utils.io import atomic_write_json, read_json
+from activegeo.utils.seeding import derive_seed, seed_everything
+
+BEST_DIR = "best"
+METRICS_FILE = "metrics.json"
+
+
+@dataclass
+class SFTConfig:
+    """Settings of one SFT run (saved as ``train_config.json``)."""
+
+    oracle: str
+    """Oracle trajectories folder (``activegeo train oracle``)."""
+    localizer: str
+    """The localizer run the oracle used (checked by weight hash)."""
+    data: str
+    """Dataset root; its ``val`` split selects the checkpoint."""
+    out: str
+    epochs: int = 24
+    batch_size: int = 256
+    lr: float = 1e-4
+    warmup: int = 50
+    """Warm-up optimizer steps before the cosine decay."""
+    weight_decay: float = 1e-4
+    grad_clip: float = 1.0
+    hidden: int = 256
+    history_dim: int = 64
+    layers: int = 2
+    use_history: bool = True
+    """False = the "without observation-history embedding" ablation."""
+    val_prompt: str = "P+B+L"
+    val_max_episodes: int | None = None
+    """Bound the val episodes (whole scenes in a seeded order)."""
+    eval_batch: int = 256
+    seed: int = 0
+    resume: bool = False
+
+
+SCHEDULES: dict[str, dict] = {
+    "tiny": {"epochs": 3, "batch_size": 32, "lr": 3e-3, "warmup": 2, "hidden": 32, "history_dim": 8,
+             "val_max_episodes": 16},
+    "demo": {"epochs": 8, "batch_size": 128, "lr": 1e-3, "warmup": 20, "val_max_episodes": 300},
+    "paper": {"epochs": 24, "batch_size": 256, "lr": 1e-4, "warmup": 50},
+}
+SCHEDULES["large"] = SCHEDULES["paper"]
+
+
+def schedule(preset: str) -> dict:
+    if preset not in SCHEDULES:
+        raise UserError(f"unknown schedule preset {preset!r} (choose from {sorted(SCHEDULES)})")
+    return dict(SCHEDULES[preset])
+
+
+# --- shared with GRPO --------------------------------------------------------------------
+def average_gradients(params: list[torch.nn.Parameter], ctx: DistContext) -> None:
+    """All-reduce the mean gradient over ranks in one flat buffer (no-op single-process)."""
+    if not ctx.distributed:
+        return
+    grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in params]
+    flat = torch.cat([g.reshape(-1) for g in grads])
+    dist.all_reduce(flat)
+    flat /= ctx.world_size
+    offset = 0
+    for p in params:
+        n = p.numel()
+        p.grad = flat[offset:offset + n].view_as(p).clone()
+        offset += n
+
+
+def closed_loop(loc, tok, ds: GeoDataset, episodes: list[Episode], policy: ActionPolicy, prompt: str,
+                cache: FeatureCache, ctx: DistContext, batch_size: int = 256) -> dict:
+    """Greedy ``policy`` through the engine on ``episodes`` -> ``{episodes, miou, acc25, acc50,
+    avg_views}``; under torchrun each rank runs every world_size-th episode and the sums are
+    all-reduced."""
+    mine = episodes[ctx.rank::ctx.world_size]
+    sums = torch.zeros(5, dtype=torch.float64)
+    if mine:
+        eset = episode_set(ds, tok, mine, prompt, seed=0)
+        was_training = policy.training
+        policy.eval()
+        records = run_episodes(loc, cache, eset.specs, eset.prompt, LearnedPolicy(policy, greedy=True),
+                               eset.sat_px, batch_size=batch_size)
+        policy.train(was_training)
+        u = torch.tensor([r.final_iou for r in records], dtype=torch.float64)
+        views = torch.tensor([r.num_views for r in records], dtype=torch.float64)
+        sums = torch.stack([u.sum(), (u >= 0.25).sum(), (u >= 0.5).sum(), views.sum(),
+                            torch.tensor(float(len(records)))]).double()
+    if ctx.distributed:
+        dist.all_reduce(sums)
+    n = float(sums[4])
+    return {"episodes": int(n), "miou": float(sums[0] / n), "acc25": float(sums[1] / n),
+            "acc50": float(sums[2] / n), "avg_views": float(sums[3] / n)}
+
+
+def best_entry(history: list[dict]) -> dict:
+    """SFT's rule: the highest val mIoU; ties (to 1e-9) go to fewer views, then the earlier."""
+    return max(history, key=lambda h: (round(h["miou"], 9), -h["avg_views"], -h["step"]))
+
+
+def load_trained_policy(run: str | Path, device="cpu") -> tuple[ActionPolicy, dict]:
+    """(selected policy in eval mode, the run's train config) of an SFT or GRPO run: the
+    ``best`` folder, or the newest checkpoint when there is none yet."""
+    run = Path(run)
+    folder = run / BEST_DIR if (run / BEST_DIR).is_dir() else model_dir(run)
+    policy = ActionPolicy.load(folder, device=device).eval()
+    cfg = read_json(run / CONFIG_FILE) if (run / CONFIG_FILE).is_file() else {}
+    return policy, cfg
+
+
+def check_fresh_or_resume(run: Path, resume: bool) -> tuple[Path, dict] | None:
+    """The checkpoint to resume from (None = start fresh); refuse to overwrite a run."""
+    found = latest_checkpoint(run) if run.is_dir() else None
+    if found is not None and not resume:
+        raise UserError("run folder already holds a checkpoint; pass --resume or pick another --out", run)
+    return found
+
+
+def record_selection(run: Path, policy: ActionPolicy, history: list[dict], best: dict, name: str,
+                     prompt: str, extra: dict | None = None) -> None:
+    """Save ``policy`` to ``<run>/best`` when the newest entry is the selected one, and write
+    ``metrics.json`` (the selected entry's val metrics and the whole history)."""
+    if best is history[-1]:
+        policy.save(run / BEST_DIR, extra={"selected": best})
+    metrics = {k: v for k, v in best.items() if k != "step"}
+    atomic_write_json(run / METRICS_FILE, {"split": "val", "prompt": prompt, "policy": name, **metrics,
+                                           "selected_step": best["step"], "history": history,
+                                           **(extra or {})})
+
+
+# --- the SFT trainer ---------------------------------------------------------------------
+def _epoch_rows(n_total: int, seed: int, epoch: int, ctx: DistContext) -> torch.Tensor:
+    """This rank's decision rows of ``epoch``; every rank gets the same count."""
+    perm = torch.randperm(n_total, generator=torch.Generator().manual_seed(derive_seed(seed, "sft-epoch", epoch)))
+    per_rank = n_total // ctx.world_size
+    if per_rank == 0:
+        raise UserError(f"{n_total} oracle decisions cannot be shared by {ctx.world_size} processes")
+    return perm[ctx.rank::ctx.world_size][:per_rank]
+
+
+def train_sft(cfg: SFTConfig, ctx: DistContext | None = None, progress: bool = True) -> Path:
+    """Train (or resume) one SFT run; returns the run folder."""
+    ctx = ctx or init_distributed()
+    run = Path(cfg.out)
+    found = check_fresh_or_resume(run, cfg.resume)
+    if found is not None and found[1].get("done"):
+        return run  # finished earlier: nothing to do
+    data = load_trajectories(cfg.oracle)
+    if data.meta.get("localizer_sha256") != localizer_identity(cfg.localizer):
+        raise UserError("the oracle trajectories were made with another localizer", Path(cfg.oracle))
+    loc, tok, _ = load_trained_localizer(cfg.localizer, device=ctx.device)
+    t = {k: v.to(ctx.device) for k, v in data.tensors.items()}
+    seed_everything(cfg.seed)  # the same initial weights on every rank
+    policy = ActionPolicy(PolicyConfig(state_dim=loc.state_dim, num_views=t["observed"].shape[1],
+                                       hidden=cfg.hidden, history_dim=cfg.history_dim, layers=cfg.layers,
+                                       use_history=cfg.use_history)).to(ctx.device)
+    if t["state"].shape[1] != loc.state_dim:
+        raise UserError(f"oracle states have {t['state'].shape[1]} features, the localizer gives "
+                        f"{loc.state_dim}", Path(cfg.oracle))
+    params = list(policy.parameters())
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    rows_per_rank = data.num_decisions // ctx.world_size
+    steps_per_epoch = -(-rows_per_rank // cfg.batch_size)
+    sched = warmup_cosine(opt, cfg.warmup, cfg.epochs * steps_per_epoch)
+    start, history = 0, []
+    if found is not None:
+        policy.load_state_dict(ActionPolicy.load(found[0]).state_dict())
+        start, extra = load_training_state(found[0], opt, sched)
+        history = extra["history"]
+    if ctx.is_main:
+        run.mkdir(parents=True, exist_ok=True)
+        save_config(run, dataclasses.asdict(cfg) | {"world_size": ctx.world_size,
+                                                    "policy": dataclasses.asdict(policy.cfg)})
+    val = GeoDataset(cfg.data, "val")
+    val_eps = select_episodes(val, cfg.val_max_episodes, cfg.seed)
+    cache = FeatureCache(loc, val, ctx.device)
+    logger = ScalarLogger(run, enabled=ctx.is_main)
+    bar = tqdm(range(start, cfg.epochs), initial=start, total=cfg.epochs, desc="train sft",
+               disable=not (progress and ctx.is_main), dynamic_ncols=True)
+    policy.train()
+    for epoch in bar:
+        rows = _epoch_rows(data.num_decisions, cfg.seed, epoch, ctx)
+        sums = torch.zeros(3, dtype=torch.float64)
+        for b, lo in enumerate(range(0, len(rows), cfg.batch_size)):
+            idx = rows[lo:lo + cfg.batch_size]
+            loss, terms = sft_loss(policy, t["state"][idx], t["observed"][idx], t["available"][idx], t["action"][idx])
+            check_finite(loss, epoch * steps_per_epoch + b, run)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            average_gradients(params, ctx)
+            torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+            opt.step()
+            sched.step()
+            sums += torch.tensor([float(loss.detach()), terms["bce"], terms["ce"]], dtype=torch.float64)
+        sums = ctx.all_reduce_mean(sums / steps_per_epoch)
+        metrics = closed_loop(loc, tok, val, val_eps, policy, cfg.val_prompt, cache, ctx, cfg.eval_batch)
+        history.append({"step": epoch + 1, **metrics})
+        logger.log(epoch + 1, {"losses/loss": sums[0], "losses/stop_bce": sums[1], "losses/view_ce": sums[2],
+                               "val/miou": metrics["miou"], "val/avg_views": metrics["avg_views"],
+                               "val/acc50": metrics["acc50"], "charts/lr": sched.get_last_lr()[0]})
+        bar.set_postfix(loss=f"{float(sums[0]):.3f}", val_miou=f"{metrics['miou']:.3f}")
+        if ctx.is_main:
+            record_selection(run, policy, history, best_entry(history), "sft", cfg.val_prompt)
+            folder = checkpoint_dir(run, epoch + 1)
+            policy.save(folder, extra={"epoch": epoch + 1, "val": metrics})
+            save_training_state(folder, epoch + 1, opt, sched, extra={"history": history})
+            publish_checkpoint(run, epoch + 1, done=epoch + 1 == cfg.epochs)
+        ctx.barrier()
+    logger.close()
+    return run
