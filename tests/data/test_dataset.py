@@ -206,6 +206,8 @@ def test_line_numbers_count_blank_lines(tmp_path):
         (lambda m: m["checksums"].update({"../outside.png": "0"}), "checksums: path '../outside.png' contains '..'"),
         (lambda m: m["checksums"].update({"/etc/passwd": "0"}), "checksums: absolute path '/etc/passwd'"),
         (lambda m: m.update(format_version=2), "unsupported format_version 2"),
+        (lambda m: m["splits"]["test"]["scenes"].append("s00000"), "splits.test.scenes lists a scene twice"),
+        (lambda m: m["viewpoints"].pop("azimuths_per_ring"), "'viewpoints' needs elevations_deg"),
         (lambda m: m["splits"]["test"]["unavailable_views"].update({"s00000": [0]}), r"view ids must be in 1..54"),
         (lambda m: m.update(num_views=50), "viewpoints give 54 views, num_views is 50"),
     ],

@@ -96,10 +96,6 @@ def _numbers(n: int) -> Callable[[object], bool]:
     return lambda v: type(v) is list and len(v) == n and all(type(x) in _NUMBER_TYPES for x in v)
 
 
-def _list_of_numbers(m: int) -> Callable[[object], bool]:
-    return _numbers(m)
-
-
 def _list_of_optional(m: int, n: int) -> Callable[[object], bool]:
     """A list of ``m`` entries, each null or a list of ``n`` numbers."""
 
@@ -204,6 +200,14 @@ def decode_image(path: Path, expected_wh: tuple[int, int] | None = None) -> np.n
 
 
 # --------------------------------------------------------------------------- manifest
+def grid_from_manifest(vp: dict) -> ViewpointGrid:
+    """The ViewpointGrid of a manifest's ``viewpoints`` entry."""
+    return ViewpointGrid(
+        tuple(float(e) for e in vp["elevations_deg"]), int(vp["azimuths_per_ring"]),
+        float(vp.get("distance_m", 110.0)), float(vp.get("fov_deg", 50.0)),
+    )
+
+
 def read_manifest(root: Path) -> dict | None:
     """Parse and check ``manifest.json``; None when absent (plain University-1652 folder)."""
     path = root / "manifest.json"
@@ -222,11 +226,8 @@ def read_manifest(root: Path) -> dict | None:
     vp = m.get("viewpoints")
     if vp is not None:
         try:
-            grid = ViewpointGrid(
-                tuple(float(e) for e in vp["elevations_deg"]), int(vp["azimuths_per_ring"]),
-                float(vp.get("distance_m", 110.0)), float(vp.get("fov_deg", 50.0)),
-            )
-        except (KeyError, TypeError, ValueError):
+            grid = grid_from_manifest(vp)
+        except (KeyError, TypeError, ValueError, AttributeError):
             raise UserError("'viewpoints' needs elevations_deg and azimuths_per_ring", path) from None
         if grid.num_views != num_views:
             raise UserError(f"viewpoints give {grid.num_views} views, num_views is {num_views}", path)
@@ -242,6 +243,8 @@ def read_manifest(root: Path) -> dict | None:
         for s in scenes:
             if problem := check_name(s):
                 raise UserError(f"splits.{name}.scenes: {problem}", path)
+        if len(set(scenes)) != len(scenes):
+            raise UserError(f"splits.{name}.scenes lists a scene twice", path)
         px = sp.get("image_px")
         if not (isinstance(px, dict) and all(_is_int(px.get(k)) and px[k] > 0 for k in ("uav", "satellite"))):
             raise UserError(f"splits.{name}.image_px must give positive 'uav' and 'satellite'", path)
@@ -275,6 +278,8 @@ class GeoDataset:
     are those of ``annotations.jsonl``, M is the length of its ``views`` lists (54 if empty) and
     a view file that does not exist is unavailable (masked).  Any problem raises UserError
     naming the file (and line); ``validate=False`` skips the range and reference checks.
+    ``_problems`` (for ``check_dataset``): a list that collects the problems instead, each
+    bad line left out.
     """
 
     def __init__(self, root: str | Path, split: str, validate: bool = True, *, _problems=None):
@@ -328,10 +333,7 @@ class GeoDataset:
     def _grid(self) -> ViewpointGrid | None:
         vp = (self.manifest or {}).get("viewpoints")
         if vp is not None:
-            return ViewpointGrid(
-                tuple(float(e) for e in vp["elevations_deg"]), int(vp["azimuths_per_ring"]),
-                float(vp.get("distance_m", 110.0)), float(vp.get("fov_deg", 50.0)),
-            )
+            return grid_from_manifest(vp)
         return ViewpointGrid() if self.num_views == DEFAULT_NUM_VIEWS else None
 
     def _index_files(self) -> None:
@@ -452,7 +454,7 @@ class GeoDataset:
         sat_box = np.array(_get(row, "sat_box", _numbers(4), "[x0, y0, x1, y1]"), np.float64)
         text = _get(row, "text", lambda v: isinstance(v, str), "a string", required=False) or ""
         views = _get(row, "views", _list_of_optional(m, 4), f"a list of {m} [cx, cy, w, h] or null")
-        vis = _get(row, "visibility", _list_of_numbers(m), f"a list of {m} numbers")
+        vis = _get(row, "visibility", _numbers(m), f"a list of {m} numbers")
         points = _get(row, "points", _list_of_optional(m, 2), f"a list of {m} [x, y] or null")
         shape = _get(row, "shape", lambda v: isinstance(v, str), "a string", required=False)
         colour = _get(row, "colour", lambda v: isinstance(v, str), "a string", required=False)
