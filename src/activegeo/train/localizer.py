@@ -28,7 +28,12 @@ from activegeo.models.localizer import build_localizer
 from activegeo.models.losses import multiview_loss, single_view_loss
 from activegeo.models.prompt_encoder import make_prompt_batch
 from activegeo.models.tokenizer import WordTokenizer
-from activegeo.train.batches import prompt_item, random_subsets, sample_trajectories, single_view_batch
+from activegeo.train.batches import (
+    prompt_item,
+    random_subsets,
+    sample_trajectories,
+    single_view_batch,
+)
 from activegeo.train.common import (
     DistContext,
     ScalarLogger,
