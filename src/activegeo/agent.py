@@ -25,8 +25,8 @@ from activegeo.models.prompt_encoder import make_prompt_batch
 from activegeo.policy.policy import ActionPolicy
 from activegeo.rollout.engine import EpisodeSpec, run_episodes
 from activegeo.rollout.policies import LearnedPolicy
-from activegeo.train.common import model_dir
 from activegeo.train.localizer import load_trained_localizer
+from activegeo.train.sft import load_trained_policy
 from activegeo.utils.errors import UserError
 
 _SCENE = "query"
@@ -103,7 +103,7 @@ class Agent:
         if localizer is None or policy is None:
             raise UserError("give a demo folder or both --localizer and --policy runs", run_dir)
         loc, tok, _ = load_trained_localizer(localizer, device=device)
-        act = ActionPolicy.load(model_dir(Path(policy)), device=device)
+        act, _ = load_trained_policy(policy, device=device)
         return cls(loc, tok, act, device)
 
     def localize(self, satellite: np.ndarray, first_view: np.ndarray, prompt: dict,

@@ -11,7 +11,6 @@ from pathlib import Path
 
 from activegeo.data.dataset import GeoDataset
 from activegeo.models.feature_cache import FeatureCache
-from activegeo.policy.policy import ActionPolicy
 from activegeo.rollout.policies import (
     FixedKPolicy,
     LearnedPolicy,
@@ -20,7 +19,7 @@ from activegeo.rollout.policies import (
     RandomPolicy,
     choose_best_order,
 )
-from activegeo.train.common import model_dir
+from activegeo.train.sft import load_trained_policy
 from activegeo.utils.errors import UserError
 
 BUILTIN = ("passive", "fixed-k", "random", "best-order", "oracle")
@@ -58,7 +57,7 @@ def make_policy(name: str, loc=None, tokenizer=None, data_root: str | Path | Non
     run = Path(name)
     if not run.is_dir():
         raise UserError(f"--policy must be one of {', '.join(BUILTIN)} or a policy run folder", name)
-    policy = ActionPolicy.load(model_dir(run)).eval()
+    policy, _ = load_trained_policy(run)
     return LearnedPolicy(policy, greedy=True), {"policy": str(run), "learned": True}
 
 

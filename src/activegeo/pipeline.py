@@ -1,0 +1,206 @@
+"""Named runs and the demo pipeline: build data, train every stage, evaluate, report.
+
+A run folder of the demo (and of ``reproduce``) looks like::
+
+    OUT/data/                       the dataset (SPEC §3 layout)
+    OUT/runs/<name>/                training runs: base, multiview, oracle, sft, grpo-lam0.01, ...
+    OUT/eval/<name>/                metrics.json + episodes.jsonl + eval_config.json
+    OUT/report/index.html           the report (``activegeo report OUT``)
+
+Every step is skipped when its result is already there, so a rerun continues where an
+interrupted one stopped (trainers resume from their latest checkpoint).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from activegeo.utils.io import read_json
+
+
+@dataclass
+class StageLog:
+    """One progress line per stage, with elapsed time; kept for the summary."""
+
+    start: float = field(default_factory=time.time)
+    lines: list[str] = field(default_factory=list)
+    echo: Callable[[str], None] = print
+
+    def run(self, name: str, done: bool, fn: Callable[[], object]):
+        t0 = time.time()
+        if done:
+            line = f"[{self._clock()}] {name}: already done, skipped"
+            self.lines.append(line)
+            self.echo(line)
+            return None
+        self.echo(f"[{self._clock()}] {name}: running")
+        result = fn()
+        line = f"[{self._clock()}] {name}: done in {time.time() - t0:.0f} s"
+        self.lines.append(line)
+        self.echo(line)
+        return result
+
+    def _clock(self) -> str:
+        s = int(time.time() - self.start)
+        return f"{s // 60:02d}:{s % 60:02d}"
+
+
+def run_done(run: Path) -> bool:
+    """A trainer run whose latest checkpoint is its final one."""
+    pointer = Path(run) / "latest.json"
+    return pointer.is_file() and bool(read_json(pointer).get("done"))
+
+
+class Workspace:
+    """Paths and idempotent steps of one demo / reproduce folder."""
+
+    def __init__(self, out: str | Path, preset: str, seed: int = 0, workers: int = 2,
+                 log: StageLog | None = None, progress: bool = True):
+        self.out, self.preset, self.seed, self.workers = Path(out), preset, seed, workers
+        self.log = log or StageLog()
+        self.progress = progress
+
+    # --- paths -------------------------------------------------------------------------
+    @property
+    def data(self) -> Path:
+        return self.out / "data"
+
+    def run_path(self, name: str) -> Path:
+        return self.out / "runs" / name
+
+    def eval_path(self, name: str) -> Path:
+        return self.out / "eval" / name
+
+    # --- steps -------------------------------------------------------------------------
+    def build_data(self) -> Path:
+        from activegeo.data.build import build_dataset
+
+        self.log.run(f"data ({self.preset})", (self.data / "manifest.json").is_file(),
+                     lambda: build_dataset(self.preset, self.data, workers=self.workers, seed=self.seed,
+                                           progress=self.progress))
+        return self.data
+
+    def localizer(self, name: str, stage: str, init: str | None = None, **overrides) -> Path:
+        from activegeo.train.localizer import LocalizerTrainConfig, schedule, train_localizer
+
+        run = self.run_path(name)
+        settings = schedule(self.preset, stage) | overrides
+        cfg = LocalizerTrainConfig(data=str(self.data), out=str(run), stage=stage,
+                                   init=str(self.run_path(init)) if init else None, seed=self.seed,
+                                   resume=True, **settings)
+        self.log.run(f"localizer {name} ({stage})", run_done(run),
+                     lambda: train_localizer(cfg, progress=self.progress))
+        return run
+
+    def oracle(self, name: str, localizer: str, **overrides) -> Path:
+        from activegeo.train.oracle import META_FILE, OracleConfig, run_oracle, schedule
+
+        run = self.run_path(name)
+        cfg = OracleConfig(localizer=str(self.run_path(localizer)), data=str(self.data), out=str(run),
+                           seed=self.seed, **(schedule(self.preset) | overrides))
+        self.log.run(f"oracle {name}", (run / META_FILE).is_file(),
+                     lambda: run_oracle(cfg, progress=self.progress))
+        return run
+
+    def sft(self, name: str, oracle: str, localizer: str, **overrides) -> Path:
+        from activegeo.train.sft import SFTConfig, schedule, train_sft
+
+        run = self.run_path(name)
+        cfg = SFTConfig(oracle=str(self.run_path(oracle)), localizer=str(self.run_path(localizer)),
+                        data=str(self.data), out=str(run), seed=self.seed, resume=True,
+                        **(schedule(self.preset) | overrides))
+        self.log.run(f"sft {name}", run_done(run), lambda: train_sft(cfg, progress=self.progress))
+        return run
+
+    def grpo(self, name: str, sft: str, localizer: str, **overrides) -> Path:
+        from activegeo.train.grpo import GRPOConfig, schedule, train_grpo
+
+        run = self.run_path(name)
+        cfg = GRPOConfig(sft=str(self.run_path(sft)), localizer=str(self.run_path(localizer)),
+                         data=str(self.data), out=str(run), seed=self.seed, resume=True,
+                         **(schedule(self.preset) | overrides))
+        self.log.run(f"grpo {name}", run_done(run), lambda: train_grpo(cfg, progress=self.progress))
+        return run
+
+    def evaluate(self, name: str, localizer: str, policy: str, split: str, prompt: str,
+                 k: str | int = 2, label: str | None = None, extra: dict | None = None,
+                 max_episodes: int | None = None) -> dict:
+        """Evaluate (or reuse) ``policy`` -> its metrics.json contents.
+
+        ``policy`` is a built-in name or the name of a policy run of this workspace.
+        """
+        from activegeo.data.dataset import GeoDataset
+        from activegeo.eval.policies import BUILTIN, make_policy
+        from activegeo.eval.run import evaluate, write_results
+        from activegeo.train.localizer import load_trained_localizer
+
+        out = self.eval_path(name)
+        if (out / "metrics.json").is_file():
+            self.log.run(f"eval {name}", True, lambda: None)
+            return read_json(out / "metrics.json")
+
+        def go():
+            loc, tok, _ = load_trained_localizer(self.run_path(localizer))
+            ds = GeoDataset(self.data, split)
+            pol = policy if policy in BUILTIN else str(self.run_path(policy))
+            engine_policy, desc = make_policy(pol, loc, tok, self.data, k, self.seed, prompt)
+            t0 = time.time()
+            metrics, records = evaluate(loc, tok, ds, engine_policy, prompt, max_episodes=max_episodes)
+            config = {"split": split, "prompt": prompt, "localizer": str(self.run_path(localizer)),
+                      "data": str(self.data), "seed": self.seed, **desc}
+            metrics = {"split": split, "prompt": prompt, **desc, "label": label or name, **(extra or {}),
+                       **metrics, "seconds": round(time.time() - t0, 2)}
+            write_results(out, metrics, records, config)
+            return metrics
+
+        return self.log.run(f"eval {name}", False, go)
+
+
+# --- the demo --------------------------------------------------------------------------
+DEMO_LAMBDA = 0.01
+
+
+def demo_evaluations(ws: Workspace) -> list[dict]:
+    """The demo's table: passive vs active on test (P+B+L) and zero-shot (P+B)."""
+    rows = []
+    for split, prompt in (("test", "P+B+L"), ("zeroshot", "P+B")):
+        tag = f"{split}-{prompt.replace('+', '')}"
+        rows.append(ws.evaluate(f"{tag}-passive", "base", "passive", split, prompt,
+                                label="passive (MoPT, 1 view)"))
+        rows.append(ws.evaluate(f"{tag}-fixed2", "multiview", "fixed-k", split, prompt, k=2,
+                                label="fixed 2 views"))
+        rows.append(ws.evaluate(f"{tag}-random", "multiview", "fixed-k", split, prompt, k="random",
+                                label="random 1-4 views"))
+        rows.append(ws.evaluate(f"{tag}-sft", "multiview", "sft", split, prompt, label="SFT"))
+        rows.append(ws.evaluate(f"{tag}-grpo", "multiview", f"grpo-lam{DEMO_LAMBDA}", split, prompt,
+                                label=f"SFT+GRPO (λ={DEMO_LAMBDA})", extra={"lam": DEMO_LAMBDA}))
+        rows.append(ws.evaluate(f"{tag}-oracle", "multiview", "oracle", split, prompt,
+                                label="greedy oracle (uses GT)"))
+    return rows
+
+
+def run_demo(out: str | Path, preset: str = "demo", seed: int = 0, workers: int = 2,
+             progress: bool = True) -> tuple[list[dict], StageLog]:
+    """Every stage of ActiveMoPT on SynthGeo ``preset``; returns the table rows and the log."""
+    ws = Workspace(out, preset, seed, workers, progress=progress)
+    ws.build_data()
+    ws.localizer("base", "single")
+    ws.localizer("multiview", "multiview", init="base")
+    ws.oracle("oracle", "multiview")
+    ws.sft("sft", "oracle", "multiview")
+    ws.grpo(f"grpo-lam{DEMO_LAMBDA}", "sft", "multiview", lam=DEMO_LAMBDA)
+    rows = demo_evaluations(ws)
+    return rows, ws.log
+
+
+def format_table(rows: list[dict]) -> str:
+    """Markdown table: split, prompt, method, mIoU, Acc@.25, Acc@.50, Avg. Views, episodes."""
+    head = "| split | prompt | method | mIoU | Acc@.25 | Acc@.50 | Avg. Views | episodes |"
+    lines = [head, "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['split']} | {r['prompt']} | {r.get('label', r['policy'])} | {r['miou']:.3f} | "
+                     f"{r['acc25']:.3f} | {r['acc50']:.3f} | {r['avg_views']:.2f} | {r['episodes']} |")
+    return "\n".join(lines)
