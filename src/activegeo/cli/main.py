@@ -19,6 +19,7 @@ COMMAND_MODULES = [
     "activegeo.cli.train",
     "activegeo.cli.eval",
     "activegeo.cli.demo",
+    "activegeo.cli.reproduce",
     "activegeo.cli.report",
 ]
 

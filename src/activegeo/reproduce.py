@@ -1,0 +1,319 @@
+"""``activegeo reproduce --table T``: the paper's tables on SynthGeo, beside the paper's numbers.
+
+Each table names the runs and evaluations it needs; :class:`~activegeo.pipeline.Workspace`
+runs or reuses them (resumable), so tables that share runs (every table shares ``base`` and
+``multiview``) pay for them once.  Output: ``OUT/tables/<T>.md`` and ``OUT/tables/<T>.json``.
+Paper numbers are from SPEC §11 (MoP-UAV / ActiveGeo-858); ours are SynthGeo, so compare
+shapes (which row wins, by how much, at how many views), not values.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+from activegeo.pipeline import DEMO_LAMBDA, Workspace
+from activegeo.utils.errors import UserError
+from activegeo.utils.io import atomic_write_json, atomic_write_text, read_json
+
+FIXED_KS = (1, 2, 3, 4, "random")
+
+# mIoU / Acc@.25 / Acc@.50 / views, from SPEC §11 (None where the paper gives none)
+PAPER = {
+    "1b": {("B", "test", "MoPT"): (0.373, 0.617, 0.407, 1.0), ("B", "test", "ActiveMoPT"): (0.389, 0.630, 0.432, 1.384),
+           ("B", "zeroshot", "MoPT"): (0.386, 0.657, 0.405, 1.0), ("B", "zeroshot", "ActiveMoPT"): (0.414, 0.689, 0.451, 1.429),
+           ("P+B", "test", "MoPT"): (0.375, 0.619, 0.405, 1.0), ("P+B", "test", "ActiveMoPT"): (0.395, 0.639, 0.434, 1.403),
+           ("P+B", "zeroshot", "MoPT"): (0.394, 0.672, 0.421, 1.0),
+           ("P+B", "zeroshot", "ActiveMoPT"): (0.422, 0.696, 0.476, 1.371),
+           ("P", "test", "MoPT"): (0.368, 0.598, 0.405, 1.0), ("P", "test", "ActiveMoPT"): (0.384, 0.611, 0.420, 1.291),
+           ("P", "zeroshot", "MoPT"): (0.381, 0.640, 0.379, 1.0),
+           ("P", "zeroshot", "ActiveMoPT"): (0.391, 0.643, 0.409, 1.195)},
+    "1c": {("L", "MoPT"): (0.365, 0.611, 0.405, 1.0), ("L", "ActiveMoPT"): (0.365, 0.600, 0.407, 1.478),
+           ("P+L", "MoPT"): (0.378, 0.620, 0.430, 1.0), ("P+L", "ActiveMoPT"): (0.390, 0.626, 0.448, 1.417),
+           ("B+L", "MoPT"): (0.385, 0.628, 0.439, 1.0), ("B+L", "ActiveMoPT"): (0.407, 0.649, 0.472, 1.452),
+           ("P+B+L", "MoPT"): (0.390, 0.639, 0.436, 1.0), ("P+B+L", "ActiveMoPT"): (0.414, 0.659, 0.478, 1.450)},
+    # mIoU (Acc@.50) at 1 / 2 / 3 / 4 / Random views
+    "2a": {"reuse Attn_init + PI": [(0.392, 0.444), (0.155, 0.051), None, None, None],
+           "Attn_init + Attn_mv": [(0.388, 0.437), (0.395, 0.448), (0.395, 0.449), (0.396, 0.448), (0.393, 0.446)],
+           "Attn_init + Attn_mv + PI": [(0.389, 0.440), (0.398, 0.455), (0.399, 0.461), (0.400, 0.459),
+                                        (0.396, 0.454)]},
+    "2b": {"passive": (0.390, 0.639, 0.436, 1.0), "SFT": (0.411, 0.657, 0.474, 1.886),
+           "SFT+GRPO": (0.414, 0.659, 0.478, 1.450)},
+    "3a": {0.3: [(0.389, 0.439), (0.393, 0.444), (0.388, 0.438), (0.386, 0.434), (0.389, 0.438)],
+           0.5: [(0.389, 0.440), (0.398, 0.455), (0.399, 0.461), (0.400, 0.459), (0.396, 0.454)],
+           0.7: [(0.387, 0.436), (0.392, 0.446), (0.394, 0.450), (0.396, 0.452), (0.391, 0.444)]},
+    "3b": {0.0: (0.417, None, 0.479, 1.933), 0.01: (0.414, None, 0.478, 1.450), 0.1: (0.405, None, 0.463, 1.000)},
+    "pi-weights": {(3, 1, 0.5): (0.398, 0.457), (0, 1, 0.5): (0.396, 0.454), (1, 1, 0.5): (0.390, 0.444),
+                   (5, 1, 0.5): (0.387, 0.439), (3, 0, 0.5): (0.382, 0.435), (3, 0.5, 0.5): (0.387, 0.442),
+                   (3, 2, 0.5): (0.396, 0.453), (3, 1, 0): (0.389, 0.445), (3, 1, 0.25): (0.389, 0.441),
+                   (3, 1, 1): (0.394, 0.443)},
+    "supervision": {"first + final": [0.389, 0.398, 0.399, 0.400, 0.396],
+                    "every step": [0.388, 0.390, 0.390, 0.388, 0.389]},
+    "oracle-threshold": {0.015: 49.32, 0.03: 37.01},
+    "view-distribution": {2: [(54, 30.44), (45, 9.67), (46, 7.35), (50, 5.67), (53, 4.95)],
+                          3: [(45, 22.03), (37, 15.25), (53, 15.25)]},
+    "history": {"with history": (0.414, 0.659, 0.478, 1.450), "without history": (0.411, 0.657, 0.470, 1.304)},
+    "delta-rho": {"with Δρ": (0.414, 0.659, 0.478, 1.450), "without Δρ": (0.411, 0.654, 0.473, 1.235)},
+}
+
+
+def _fmt(v, digits=3):
+    return "—" if v is None else f"{v:.{digits}f}"
+
+
+def _m(row: dict) -> str:
+    return f"{row['miou']:.3f} / {row['acc25']:.3f} / {row['acc50']:.3f} ({row['avg_views']:.2f})"
+
+
+def _p(t) -> str:
+    return "—" if t is None else f"{_fmt(t[0])} / {_fmt(t[1])} / {_fmt(t[2])} ({t[3]:.3f})"
+
+
+def _mk(row: dict) -> str:
+    return f"{row['miou']:.3f} ({row['acc50']:.3f})"
+
+
+def _pk(t) -> str:
+    return "—" if t is None else f"{t[0]:.3f} ({t[1]:.3f})"
+
+
+class Tables:
+    """Table builders over one workspace; each returns (markdown, json rows)."""
+
+    def __init__(self, ws: Workspace):
+        self.ws = ws
+
+    # --- shared runs -------------------------------------------------------------------
+    def core(self, grpo_lam: float = DEMO_LAMBDA) -> str:
+        ws = self.ws
+        ws.build_data()
+        ws.localizer("base", "single")
+        ws.localizer("multiview", "multiview", init="base")
+        ws.oracle("oracle", "multiview")
+        ws.sft("sft", "oracle", "multiview")
+        name = f"grpo-lam{grpo_lam}"
+        ws.grpo(name, "sft", "multiview", lam=grpo_lam)
+        return name
+
+    def fixed_rows(self, localizer: str, split: str = "test", prompt: str = "P+B+L") -> list[dict]:
+        rows = []
+        for k in FIXED_KS:
+            loc = "base" if k == 1 and localizer == "base" else localizer
+            rows.append(self.ws.evaluate(f"{split}-{prompt.replace('+', '')}-{localizer}-fixed{k}", loc,
+                                         "fixed-k", split, prompt, k=k, label=f"{localizer} fixed {k}"))
+        return rows
+
+    def passive_active(self, prompt: str, split: str, grpo: str) -> tuple[dict, dict]:
+        tag = f"{split}-{prompt.replace('+', '')}"
+        mopt = self.ws.evaluate(f"{tag}-passive", "base", "passive", split, prompt, label="MoPT (passive)")
+        active = self.ws.evaluate(f"{tag}-{grpo}", "multiview", grpo, split, prompt, label="ActiveMoPT")
+        return mopt, active
+
+    # --- the tables --------------------------------------------------------------------
+    def t1a(self):
+        return self._prompt_table("1a", ["P"])
+
+    def t1b(self):
+        return self._prompt_table("1b", ["B", "P+B"])
+
+    def _prompt_table(self, key: str, prompts: list[str]):
+        grpo = self.core()
+        lines = ["| prompt | method | ours test | paper MoP-UAV | ours zero-shot | paper ActiveGeo-858 |",
+                 "|---|---|---|---|---|---|"]
+        rows = []
+        for prompt in prompts:
+            t = self.passive_active(prompt, "test", grpo)
+            z = self.passive_active(prompt, "zeroshot", grpo)
+            for i, method in enumerate(("MoPT", "ActiveMoPT")):
+                paper = PAPER["1b"]
+                lines.append(f"| {prompt} | {method} | {_m(t[i])} | {_p(paper.get((prompt, 'test', method)))} | "
+                             f"{_m(z[i])} | {_p(paper.get((prompt, 'zeroshot', method)))} |")
+                rows += [t[i], z[i]]
+        note = ("Passive CVOGL baselines (DetGeo, OCGNet, ReCOT, TROGeo) are not in this table: "
+                "they are not implemented yet (issue 6)." if key == "1a" else "")
+        return "\n".join(lines) + ("\n\n" + note if note else ""), rows
+
+    def t1c(self):
+        grpo = self.core()
+        lines = ["| prompt | ours MoPT → ActiveMoPT | paper MoPT → ActiveMoPT |", "|---|---|---|"]
+        rows = []
+        for prompt in ("L", "P+L", "B+L", "P+B+L"):
+            mopt, active = self.passive_active(prompt, "test", grpo)
+            lines.append(f"| {prompt} | {_m(mopt)} → {_m(active)} | {_p(PAPER['1c'][(prompt, 'MoPT')])} → "
+                         f"{_p(PAPER['1c'][(prompt, 'ActiveMoPT')])} |")
+            rows += [mopt, active]
+        return "\n".join(lines), rows
+
+    def t2a(self):
+        ws = self.ws
+        self.core()
+        ws.localizer("multiview-reuse", "multiview", init="base", reuse_init=True)
+        ws.localizer("multiview-nopi", "multiview", init="base", use_pi=False)
+        variants = [("reuse Attn_init + PI", "multiview-reuse"), ("Attn_init + Attn_mv", "multiview-nopi"),
+                    ("Attn_init + Attn_mv + PI", "multiview")]
+        return self._fixed_table(variants, PAPER["2a"])
+
+    def t3a(self):
+        ws = self.ws
+        self.core()
+        variants = []
+        for tau in (0.3, 0.5, 0.7):
+            name = "multiview" if tau == 0.5 else f"multiview-tau{tau}"
+            if tau != 0.5:
+                ws.localizer(name, "multiview", init="base", tau=tau)
+            variants.append((f"τ = {tau}", name))
+        return self._fixed_table(variants, {f"τ = {t}": v for t, v in PAPER["3a"].items()})
+
+    def _fixed_table(self, variants, paper):
+        head = "| localizer | " + " | ".join(f"{k} view(s) ours | paper" for k in FIXED_KS) + " |"
+        lines = [head, "|---|" + "---|---|" * len(FIXED_KS)]
+        rows = []
+        for label, run in variants:
+            found = self.fixed_rows(run)
+            rows += found
+            cells = [f"{_mk(r)} | {_pk(p)}" for r, p in zip(found, paper[label], strict=True)]
+            lines.append(f"| {label} | " + " | ".join(cells) + " |")
+        return "\n".join(lines) + "\n\nmIoU (Acc@.50), test split, P+B+L.", rows
+
+    def t2b(self):
+        grpo = self.core()
+        ws = self.ws
+        rows = [ws.evaluate("test-PBL-passive", "base", "passive", "test", "P+B+L", label="passive"),
+                ws.evaluate("test-PBL-sft", "multiview", "sft", "test", "P+B+L", label="SFT"),
+                ws.evaluate(f"test-PBL-{grpo}", "multiview", grpo, "test", "P+B+L", label="SFT+GRPO")]
+        return self._method_table(rows, PAPER["2b"], ["passive", "SFT", "SFT+GRPO"])
+
+    def _method_table(self, rows, paper, keys):
+        lines = ["| method | ours mIoU / Acc@.25 / Acc@.50 (views) | paper |", "|---|---|---|"]
+        for r, k in zip(rows, keys, strict=True):
+            lines.append(f"| {r.get('label', k)} | {_m(r)} | {_p(paper[k])} |")
+        return "\n".join(lines) + "\n\nTest split, P+B+L.", rows
+
+    def t3b(self):
+        self.core()
+        ws = self.ws
+        rows = []
+        for lam in (0.0, 0.01, 0.1):
+            name = f"grpo-lam{lam}"
+            ws.grpo(name, "sft", "multiview", lam=lam)
+            rows.append(ws.evaluate(f"test-PBL-{name}", "multiview", name, "test", "P+B+L",
+                                    label=f"λ = {lam}", extra={"lam": lam}))
+        return self._method_table(rows, {f"λ = {k}": v for k, v in PAPER["3b"].items()},
+                                  [f"λ = {lam}" for lam in (0.0, 0.01, 0.1)])
+
+    def pi_weights(self):
+        self.core()
+        ws = self.ws
+        lines = ["| (w_s, w_m, w_r) | ours mean over 2/3/4/Random views | paper |", "|---|---|---|"]
+        rows = []
+        for w in PAPER["pi-weights"]:
+            name = "multiview" if w == (3, 1, 0.5) else "multiview-pi" + "-".join(str(x) for x in w)
+            if name != "multiview":
+                ws.localizer(name, "multiview", init="base", pi_weights=tuple(float(x) for x in w))
+            found = self.fixed_rows(name)[1:]
+            rows += found
+            miou = sum(r["miou"] for r in found) / len(found)
+            acc = sum(r["acc50"] for r in found) / len(found)
+            lines.append(f"| {w} | {miou:.3f} ({acc:.3f}) | {_pk(PAPER['pi-weights'][w])} |")
+        return "\n".join(lines), rows
+
+    def supervision(self):
+        self.core()
+        self.ws.localizer("multiview-every", "multiview", init="base", every_step=True)
+        variants = [("first + final", "multiview"), ("every step", "multiview-every")]
+        paper = {k: [(v, None) for v in vals] for k, vals in PAPER["supervision"].items()}
+        head = "| supervision | " + " | ".join(f"{k} ours | paper" for k in FIXED_KS) + " |"
+        lines = [head, "|---|" + "---|---|" * len(FIXED_KS)]
+        rows = []
+        for label, run in variants:
+            found = self.fixed_rows(run)
+            rows += found
+            cells = [f"{r['miou']:.3f} | {p[0]:.3f}" for r, p in zip(found, paper[label], strict=True)]
+            lines.append(f"| {label} | " + " | ".join(cells) + " |")
+        return "\n".join(lines) + "\n\nmIoU, test split, P+B+L.", rows
+
+    def oracle_threshold(self):
+        self.core()
+        lines = ["| min gain | ours: trajectories improved | avg views | paper |", "|---|---|---|---|"]
+        rows = []
+        for gain in (0.0, 0.015, 0.03):
+            name = "oracle" if gain == 0.015 else f"oracle-gain{gain}"
+            run = self.ws.oracle(name, "multiview", min_gain=gain)
+            m = read_json(run / "metrics.json")
+            rows.append({"min_gain": gain, **m})
+            paper = PAPER["oracle-threshold"].get(gain)
+            lines.append(f"| {gain} | {100 * m['improved_share']:.2f}% | {m['avg_views']:.2f} | "
+                         f"{'—' if paper is None else f'{paper:.2f}%'} |")
+        return "\n".join(lines), rows
+
+    def view_distribution(self):
+        grpo = self.core()
+        m = self.ws.evaluate(f"test-PBL-{grpo}", "multiview", grpo, "test", "P+B+L", label="SFT+GRPO")
+        lines = ["| step | ours: top viewpoints (share) | paper |", "|---|---|---|"]
+        for step in (2, 3):
+            shares = m["view_histograms"].get(str(step))
+            ours = "—" if shares is None else ", ".join(
+                f"{v + 1} {100 * s:.2f}%" for v, s in sorted(enumerate(shares), key=lambda x: -x[1])[:5] if s > 0)
+            paper = ", ".join(f"{v} {s:.2f}%" for v, s in PAPER["view-distribution"][step])
+            lines.append(f"| {step} | {ours} | {paper} |")
+        return "\n".join(lines), [m]
+
+    def history(self):
+        self.core()
+        ws = self.ws
+        ws.sft("sft-nohist", "oracle", "multiview", use_history=False)
+        ws.grpo("grpo-nohist", "sft-nohist", "multiview", lam=DEMO_LAMBDA)
+        rows = [ws.evaluate(f"test-PBL-grpo-lam{DEMO_LAMBDA}", "multiview", f"grpo-lam{DEMO_LAMBDA}", "test", "P+B+L",
+                            label="with history"),
+                ws.evaluate("test-PBL-grpo-nohist", "multiview", "grpo-nohist", "test", "P+B+L",
+                            label="without history")]
+        return self._method_table(rows, PAPER["history"], ["with history", "without history"])
+
+    def delta_rho(self):
+        self.core()
+        ws = self.ws
+        ws.grpo("grpo-nodrho", "sft", "multiview", lam=DEMO_LAMBDA, delta_rho=False)
+        rows = [ws.evaluate(f"test-PBL-grpo-lam{DEMO_LAMBDA}", "multiview", f"grpo-lam{DEMO_LAMBDA}", "test", "P+B+L",
+                            label="with Δρ"),
+                ws.evaluate("test-PBL-grpo-nodrho", "multiview", "grpo-nodrho", "test", "P+B+L", label="without Δρ")]
+        return self._method_table(rows, PAPER["delta-rho"], ["with Δρ", "without Δρ"])
+
+
+TABLES: dict[str, tuple[str, Callable[[Tables], tuple[str, list]]]] = {
+    "1a": ("Table 1(a): point prompt, test and zero-shot", Tables.t1a),
+    "1b": ("Table 1(b): B and P+B prompts, test and zero-shot", Tables.t1b),
+    "1c": ("Table 1(c): prompt combinations with text, test", Tables.t1c),
+    "2a": ("Table 2(a): multi-view localizer variants at fixed view counts", Tables.t2a),
+    "2b": ("Table 2(b): passive vs SFT vs SFT+GRPO", Tables.t2b),
+    "3a": ("Table 3(a): success threshold τ of the PI loss", Tables.t3a),
+    "3b": ("Table 3(b): view cost λ of GRPO", Tables.t3b),
+    "pi-weights": ("Appendix: PI loss weights", Tables.pi_weights),
+    "supervision": ("Appendix: supervision at first + final vs every step", Tables.supervision),
+    "oracle-threshold": ("Appendix: oracle gain threshold and share of improved trajectories",
+                         Tables.oracle_threshold),
+    "view-distribution": ("Appendix: viewpoints chosen at steps 2 and 3", Tables.view_distribution),
+    "history": ("Appendix: observation-history embedding on / off", Tables.history),
+    "delta-rho": ("Appendix: Δρ fallback reward on / off", Tables.delta_rho),
+}
+
+
+def reproduce(table: str, out: str | Path, preset: str = "demo", seed: int = 0, workers: int = 2,
+              progress: bool = True) -> Path:
+    """Run or reuse what ``table`` needs; write ``OUT/tables/<table>.md`` and ``.json``."""
+    if table not in TABLES:
+        raise UserError(f"unknown table {table!r} (choose from {', '.join(TABLES)})")
+    title, build = TABLES[table]
+    ws = Workspace(out, preset, seed, workers, progress=progress)
+    markdown, rows = build(Tables(ws))
+    text = (f"## {title}\n\nSynthGeo `{preset}` (seed {seed}); paper numbers from MoP-UAV / ActiveGeo-858 "
+            f"(SPEC §11). Cells: mIoU / Acc@.25 / Acc@.50 (Avg. Views) unless the table says otherwise.\n\n"
+            f"{markdown}\n")
+    path = Path(out) / "tables" / f"{table}.md"
+    atomic_write_text(path, text)
+    atomic_write_json(path.with_suffix(".json"), {"table": table, "title": title, "preset": preset, "seed": seed,
+                                                  "rows": [_strip(r) for r in rows], "stages": ws.log.lines})
+    return path
+
+
+def _strip(row: dict) -> dict:
+    return {k: v for k, v in row.items() if k not in ("view_histograms", "history", "config")}
