@@ -128,7 +128,10 @@ def _build_or_resume(cfg: LocalizerTrainConfig, train: GeoDataset, run: Path):
     if cfg.stage == "single":
         tok = WordTokenizer.build(t.text for t in train.targets if t.text)
         sizes = _image_sizes(train)
-        loc = build_localizer(**{**sizes, **cfg.model, "vocab_size": tok.vocab_size})
+        try:
+            loc = build_localizer(**{**sizes, **cfg.model, "vocab_size": tok.vocab_size})
+        except TypeError as exc:  # an unknown --model setting
+            raise UserError(str(exc)) from None
         return loc, tok, None
     if not cfg.init:
         raise UserError("stage multiview needs --init: the single-view run to start from")
