@@ -8,7 +8,12 @@ exposure / colour / noise jitter so views are not pixel-clean.
 
 Per view an 8-bit id image (0 = ground or sky, object index + 1) gives each target its
 visible pixels; visibility = visible pixels / pixels of the target rendered alone (the
-same polygons drawn into an empty crop, so frame truncation counts as invisible).
+same silhouette drawn into an empty crop, so frame truncation counts as invisible).
+
+Speed: the polygons of all views (faces in painter's order, silhouettes, crops) are built
+at once in numpy, per group of objects with the same number of sides, so a view costs one
+ground warp plus one C-level fill per polygon; the per-target boxes, points and pixel
+counts come from one pass over the stacked id buffers.
 """
 
 from __future__ import annotations
@@ -61,19 +66,39 @@ def _hull(points: np.ndarray) -> np.ndarray:
     return np.array(lower[:-1] + upper[:-1])
 
 
-def _shade(rgb, normal: np.ndarray, sun: np.ndarray) -> tuple[int, int, int]:
-    k = AMBIENT + DIFFUSE * max(0.0, float(normal @ sun))
-    return tuple(int(min(255, c * k)) for c in rgb)
+# C-level fills take PIL's packed ink; ImageDraw.polygon would add ~1.5 us of Python per call
+_INK = ImageDraw.Draw(Image.new("RGB", (1, 1))).draw.draw_ink
+
+
+def _shade(rgb, normals: np.ndarray, sun: np.ndarray) -> list[tuple[int, int, int]]:
+    """Lambertian colours of faces with unit ``normals`` (k, 3)."""
+    k = AMBIENT + DIFFUSE * np.maximum(0.0, normals @ sun)
+    return [tuple(c) for c in np.minimum(255, np.multiply.outer(k, rgb)).astype(int).tolist()]
+
+
+class _Group:
+    """Objects with the same side count ``n``, as rows of ``_Geometry``'s flat arrays:
+    ``objects`` (G,) indices; ``bottom`` / ``top`` (G, n) vertex rows; ``faces`` (G, n)
+    side-face rows (face i joins vertices i and i + 1)."""
+
+    def __init__(self, objects: list[int], spans: list[tuple[int, int]], face_start: np.ndarray):
+        self.objects = np.asarray(objects)
+        self.n = spans[objects[0]][1]
+        steps = np.arange(self.n)
+        self.bottom = np.array([spans[o][0] for o in objects])[:, None] + steps
+        self.top = self.bottom + self.n
+        self.faces = face_start[self.objects][:, None] + steps
 
 
 class _Geometry:
-    """View-independent arrays of a scene: all vertices in one array for batched projection."""
+    """View-independent arrays of a scene: all vertices in one array for batched projection
+    (per object its n bottom then n top vertices, then the shadow outlines), face normals
+    and mid-points, inks, and the objects grouped by side count."""
 
     def __init__(self, scene: Scene):
         sun = scene.sun / np.linalg.norm(scene.sun)
-        verts, self.spans, self.side_colours, self.top_colours = [], [], [], []
-        mids, normals, self.face_owner = [], [], []
-        shadows = []
+        verts, self.spans, side_inks, self.top_colours = [], [], [], []
+        mids, normals, shadows = [], [], []
         off = 0
         for o in scene.objects:
             fp = o.footprint
@@ -85,12 +110,12 @@ class _Geometry:
             nrm = np.c_[edge[:, 1], -edge[:, 0]] / np.linalg.norm(edge, axis=1, keepdims=True)
             mids.append(fp + edge / 2)
             normals.append(nrm)
-            self.face_owner += [o.index] * n
             rgb = COLOURS[o.colour]
-            self.side_colours.append([_shade(rgb, np.r_[v, 0.0], sun) for v in nrm])
-            self.top_colours.append(_shade(rgb, np.array([0.0, 0.0, 1.0]), sun))
+            side_inks += [_INK(c) for c in _shade(rgb, np.c_[nrm, np.zeros(n)], sun)]
+            self.top_colours += _shade(rgb, np.array([[0.0, 0.0, 1.0]]), sun)
             shift = -o.height * sun[:2] / max(sun[2], 0.2)
             shadows.append(_hull(np.r_[fp, fp + shift]))
+        self.object_verts = off
         self.shadow_spans = []
         for h in shadows:
             verts.append(np.c_[h, np.zeros(len(h))])
@@ -99,9 +124,15 @@ class _Geometry:
         self.verts = np.concatenate(verts)
         self.mids = np.concatenate(mids)
         self.normals = np.concatenate(normals)
+        self.side_inks = np.array(side_inks)
+        self.top_inks = np.array([_INK(c) for c in self.top_colours])
         self.centres = np.array([o.centre for o in scene.objects])
         self.heights = np.array([o.height for o in scene.objects])
         self.face_start = np.cumsum([0] + [n for _, n in self.spans])[:-1]
+        by_sides: dict[int, list[int]] = {}
+        for o in scene.objects:
+            by_sides.setdefault(len(o.footprint), []).append(o.index)
+        self.groups = [_Group(objs, self.spans, self.face_start) for objs in by_sides.values()]
 
 
 def _ground_texture(scene: Scene, geo: _Geometry, rng: np.random.Generator,
@@ -188,43 +219,156 @@ def _sky_polygon(zrow: np.ndarray, px: int) -> list[float]:
     return out
 
 
-def _object_polygons(uv: list[float], start: int, n: int, vis: list[bool], top: bool):
-    """Flat pixel polygons of one prism: its visible side faces as (face index, coords) and
-    its silhouette (None when no side faces the camera).
-
-    The visible sides of a convex prism are one run of edges ``first..last``; the outline is
-    the bottom of that run, then the top edge of the run back (camera below the roof) or
-    the roof's far edges round to ``first`` (camera above it).
-    """
-    k = sum(vis)
-    if k == 0:
-        return [], None
-    first = 0 if k == n else next(i for i in range(n) if vis[i] and not vis[i - 1])
-    run = [(first + s) % n for s in range(k + 1)]
-    bottom = [uv[2 * (start + i):2 * (start + i) + 2] for i in range(n)]
-    upper = [uv[2 * (start + n + i):2 * (start + n + i) + 2] for i in range(n)]
-    faces = [(i, bottom[i] + bottom[j] + upper[j] + upper[i])
-             for i, j in zip(run[:-1], run[1:], strict=True)]
-    outline = [c for i in run for c in bottom[i]]
-    back = reversed(run) if not top else [(run[-1] + s) % n for s in range(n - k + 1)]
-    outline += [c for i in back for c in upper[i]]
-    return faces, outline
-
-
-def _alone_pixels(outline: list[float]) -> int:
-    """Pixels of one silhouette drawn alone into its own crop (never clipped by a frame)."""
-    xs, ys = outline[0::2], outline[1::2]
-    x0, y0 = math.floor(min(xs)), math.floor(min(ys))
-    img = Image.new("L", (math.ceil(max(xs)) - x0 + 2, math.ceil(max(ys)) - y0 + 2), 0)
-    shifted = [c - (x0 if i % 2 == 0 else y0) for i, c in enumerate(outline)]
-    ImageDraw.Draw(img).draw.draw_polygon(shifted, 1, 1)
-    return img.histogram()[1]
-
-
 @functools.lru_cache(maxsize=8)
 def _poses(grid: ViewpointGrid) -> tuple:
     """Camera poses of a grid, computed once per process."""
     return tuple(grid.poses())
+
+
+def _group_polygons(g: _Group, uv: np.ndarray, face_vis: np.ndarray, top_vis: np.ndarray):
+    """Pixel polygons of one group's prisms in every view (M views, G objects, n sides).
+
+    The visible sides of a convex prism are one run of faces ``first..first+k-1``; its
+    silhouette is the bottom of that run, then the top edge of the run back (camera below
+    the roof) or the roof's far edges round to ``first`` (camera above it).
+
+    Returns ``run`` (M, G, n) face index in run order, ``in_run`` (M, G, n) its mask,
+    ``quads`` (M, G, n, 8) the side faces in run order, ``roofs`` (M, G, 2n), ``roof_vis``
+    (M, G), ``sil`` (M, G, 4n + 4) silhouettes padded with their last vertex and
+    ``sil_len`` (M, G) their coordinate count (0: no side faces the camera).
+    """
+    n = g.n
+    b, u = uv[:, g.bottom], uv[:, g.top]                          # (M, G, n, 2)
+    vis = face_vis[:, g.faces]
+    above = top_vis[:, g.objects]
+    k = vis.sum(-1)
+    first = (vis & ~np.roll(vis, 1, axis=-1)).argmax(-1)          # 0 when all face it
+    steps = np.arange(n)
+    run = (first[..., None] + steps) % n
+    in_run = steps < k[..., None]
+    quads = np.stack([b, np.roll(b, -1, axis=2), np.roll(u, -1, axis=2), u], axis=3)
+    quads = np.take_along_axis(quads, run[..., None, None], axis=2).reshape(*run.shape, 8)
+
+    p = np.arange(2 * n + 2)
+    fk, kk, up_above = first[..., None], k[..., None], above[..., None]
+    n_bottom = kk + 1
+    n_upper = np.where(up_above, n - kk + 1, n_bottom)
+    q = np.clip(p - n_bottom, 0, n_upper - 1)
+    upper = np.where(up_above, fk + kk + q, fk + kk - q) % n
+    rows = np.where(p < n_bottom, (fk + p) % n, n + upper)
+    sil = np.take_along_axis(np.concatenate([b, u], axis=2), rows[..., None], axis=2)
+    sil_len = np.where(k > 0, 2 * (n_bottom + n_upper)[..., 0], 0)
+    return (run, in_run, quads, u.reshape(*u.shape[:2], 2 * n), above & (k > 0),
+            sil.reshape(*sil.shape[:2], -1), sil_len)
+
+
+@dataclass
+class _Polygons:
+    """Every polygon of every view as flat pixel coordinate lists.
+
+    ``fills`` / ``inks``: side faces and roofs; ``fill_order``: indices into ``fills``,
+    far to near, all views one after the other, view v ending at ``fill_end[v]``.
+    ``outlines`` / ``outline_ids`` (object index + 1): the silhouettes for the id buffer in
+    the same order, view v ending at ``outline_end[v]``.  ``sil`` (M, O, C), ``sil_len``
+    (M, O) and ``sil_box`` (M, O, 4) xyxy float pixels: every object's silhouette."""
+
+    fills: list
+    inks: list
+    fill_order: list
+    fill_end: list
+    outlines: list
+    outline_ids: list
+    outline_end: list
+    sil: np.ndarray
+    sil_len: np.ndarray
+    sil_box: np.ndarray
+
+
+def _polygons(geo: _Geometry, uv: np.ndarray, face_vis: np.ndarray, top_vis: np.ndarray,
+              order: np.ndarray) -> _Polygons:
+    """All polygons of all views; ``order`` (M, O): object indices far to near per view."""
+    m, n_obj = order.shape
+    width = max(g.n for g in geo.groups) + 1                      # n side slots + roof
+    slots = np.full((m, n_obj, width), -1)
+    sil = np.zeros((m, n_obj, 4 * width))
+    sil_len = np.zeros((m, n_obj), int)
+    sil_box = np.zeros((m, n_obj, 4))
+    fills: list = []
+    inks: list = []
+    for g in geo.groups:
+        run, in_run, quads, roofs, roof_vis, g_sil, g_len = _group_polygons(g, uv, face_vis, top_vis)
+        local = np.full((m, len(g.objects), g.n + 1), -1)
+        n_sides = int(in_run.sum())
+        local[..., :g.n][in_run] = len(fills) + np.arange(n_sides)
+        local[..., g.n][roof_vis] = len(fills) + n_sides + np.arange(int(roof_vis.sum()))
+        slots[:, g.objects, :g.n + 1] = local
+        fills += quads[in_run].tolist() + roofs[roof_vis].tolist()
+        side_inks = np.broadcast_to(geo.side_inks[g.faces], run.shape)
+        inks += np.take_along_axis(side_inks, run, axis=-1)[in_run].tolist()
+        inks += np.broadcast_to(geo.top_inks[g.objects], roof_vis.shape)[roof_vis].tolist()
+        sil[:, g.objects, :g_sil.shape[-1]] = g_sil
+        sil_len[:, g.objects] = g_len
+        xs, ys = g_sil[..., 0::2], g_sil[..., 1::2]
+        sil_box[:, g.objects] = np.stack([xs.min(-1), ys.min(-1), xs.max(-1), ys.max(-1)], -1)
+
+    drawn = np.take_along_axis(slots, order[..., None], axis=1).reshape(m, -1)
+    keep = drawn >= 0
+    o_len = np.take_along_axis(sil_len, order, axis=1)
+    o_sil = np.take_along_axis(sil, order[..., None], axis=1)[o_len > 0]
+    lengths = o_len[o_len > 0].tolist()
+    return _Polygons(
+        fills, inks, drawn[keep].tolist(), np.cumsum(keep.sum(1)).tolist(),
+        [c[:k] for c, k in zip(o_sil.tolist(), lengths, strict=True)],
+        (order + 1)[o_len > 0].tolist(), np.cumsum((o_len > 0).sum(1)).tolist(),
+        sil, sil_len, sil_box)
+
+
+def _alone_pixels(sil: np.ndarray, sil_len: np.ndarray, box: np.ndarray) -> np.ndarray:
+    """Pixels of each silhouette (K, C) drawn alone (never clipped by a frame): every one
+    into its own crop of its box (K, 4), the crops side by side in one canvas."""
+    if len(sil) == 0:
+        return np.zeros(0, int)
+    x0, y0 = np.floor(box[:, 0]), np.floor(box[:, 1])
+    w = (np.ceil(box[:, 2]) - x0 + 2).astype(int)
+    h = (np.ceil(box[:, 3]) - y0 + 2).astype(int)
+    start = np.cumsum(w) - w
+    shift = np.empty_like(sil)
+    shift[:, 0::2] = (x0 - start)[:, None]
+    shift[:, 1::2] = y0[:, None]
+    canvas = Image.new("L", (int(w.sum()), int(h.max())), 0)
+    draw = ImageDraw.Draw(canvas).draw
+    for poly, k in zip((sil - shift).tolist(), sil_len.tolist(), strict=True):
+        draw.draw_polygon(poly[:k], 1, 1)
+    return np.add.reduceat(np.asarray(canvas).sum(axis=0), start)
+
+
+def _target_pixels(ids: np.ndarray, targets: list[int]):
+    """Visible pixels of each target in stacked id buffers ``ids`` (M, U, U).
+
+    Returns ``counts`` (M, T), and for the (view, target) pairs with pixels, in
+    view-major order: ``pairs`` (K, 2), ``boxes`` (K, 4) xyxy pixels (exclusive max) and
+    ``points`` (K, 2) the pixel nearest the pixels' mean (first in row-major order on
+    ties), as pixel centres.
+    """
+    m, n_t = ids.shape[0], len(targets)
+    lut = np.zeros(256, np.uint8)
+    lut[np.asarray(targets) + 1] = np.arange(1, n_t + 1)
+    slot = lut[ids]
+    v, y, x = np.nonzero(slot)
+    group = v * n_t + slot[v, y, x] - 1
+    counts = np.bincount(group, minlength=m * n_t)
+    order = np.argsort(group, kind="stable")                       # keeps row-major order
+    group, x, y = group[order], x[order], y[order]
+    start = np.flatnonzero(np.diff(group, prepend=-1))
+    size = counts[group[start]]
+    boxes = np.stack([np.minimum.reduceat(x, start), np.minimum.reduceat(y, start),
+                      np.maximum.reduceat(x, start) + 1, np.maximum.reduceat(y, start) + 1], 1)
+    mx = np.repeat(np.add.reduceat(x, start) / size, size)
+    my = np.repeat(np.add.reduceat(y, start) / size, size)
+    nearest = np.lexsort(((x - mx) ** 2 + (y - my) ** 2, group))[start]
+    points = np.stack([x[nearest], y[nearest]], 1) + 0.5
+    pairs = np.stack(np.divmod(group[start], n_t), 1)
+    return counts.reshape(m, n_t), pairs, boxes.astype(float), points
 
 
 def render_scene(scene: Scene, uav_px: int = 128, sat_px: int = 128,
@@ -240,32 +384,28 @@ def render_scene(scene: Scene, uav_px: int = 128, sat_px: int = 128,
                                          dtype=np.uint8))
     satellite = _jitter(_render_satellite(scene, geo, texture, frame), rng, noise, amp)
     ground_rgb = GROUND[scene.config.ground]
-    # C-level fills with precomputed inks: ImageDraw.polygon adds ~1.5 us of Python per call
-    ink = ImageDraw.Draw(Image.new("RGB", (1, 1))).draw.draw_ink
-    side_inks = [[ink(c) for c in cols] for cols in geo.side_colours]
-    top_inks = [ink(c) for c in geo.top_colours]
-    sky_ink = ink(SKY)
+    sky_ink = _INK(SKY)
 
     poses = _poses(grid)
     pos = np.stack([p.position for p in poses])                 # (M, 3)
     rot = np.stack([p.rotation for p in poses])                 # (M, 3, 3)
-    cam = np.einsum("mij,mnj->mni", rot, geo.verts[None] - pos[:, None])   # (M, N, 3)
+    verts = geo.verts[:geo.object_verts]
+    cam = np.einsum("mij,mnj->mni", rot, verts[None] - pos[:, None])   # (M, N, 3)
     f = (uav_px / 2) / math.tan(math.radians(grid.fov_deg) / 2)
-    uv_all = cam[..., :2] / np.maximum(cam[..., 2:], 1e-6) * f + uav_px / 2
+    uv = cam[..., :2] / np.maximum(cam[..., 2:], 1e-6) * f + uav_px / 2
     # side face visible when the camera is on its outer side; top when the camera is above
     to_cam = pos[:, None, :2] - geo.mids[None]
-    face_vis = (np.einsum("mfi,fi->mf", to_cam, geo.normals) > 0).tolist()
-    top_vis = (pos[:, 2:3] > geo.heights[None]).tolist()
+    face_vis = np.einsum("mfi,fi->mf", to_cam, geo.normals) > 0
+    top_vis = pos[:, 2:3] > geo.heights[None]
     dist = np.linalg.norm(pos[:, None, :2] - geo.centres[None], axis=2)
-    order = np.argsort(-dist, axis=1, kind="stable").tolist()
+    order = np.argsort(-dist, axis=1, kind="stable")
+    polys = _polygons(geo, uv, face_vis, top_vis, order)
 
-    targets = scene.targets
-    is_target = set(targets)
     n_views = grid.num_views
-    vis_frac = np.zeros((len(targets), n_views))
-    boxes: list[list] = [[None] * n_views for _ in targets]
-    points: list[list] = [[None] * n_views for _ in targets]
-    views, id_buffers = [], []
+    ids = np.empty((n_views, uav_px, uav_px), np.uint8)
+    views = []
+    fill_at = outline_at = 0
+    fills, inks, outlines, outline_ids = polys.fills, polys.inks, polys.outlines, polys.outline_ids
     for v in range(n_views):
         coeffs, zrow = _ground_homography(poses[v], uav_px, scene.config.extent_m)
         img = texture.transform((uav_px, uav_px), Image.PERSPECTIVE, coeffs.tolist(),
@@ -274,39 +414,30 @@ def render_scene(scene: Scene, uav_px: int = 128, sat_px: int = 128,
         sky = _sky_polygon(zrow, uav_px)
         if len(sky) >= 6:
             draw.draw_polygon(sky, sky_ink, 1)
-        ids = Image.new("L", (uav_px, uav_px), 0)
-        idraw = ImageDraw.Draw(ids).draw
-        uv = uv_all[v].ravel().tolist()
-        vis_v, top_v = face_vis[v], top_vis[v]
-        alone = {}
-        for o in order[v]:
-            start, n = geo.spans[o]
-            fs = geo.face_start[o]
-            faces, outline = _object_polygons(uv, start, n, vis_v[fs:fs + n], top_v[o])
-            if outline is None:
-                continue
-            for i, poly in faces:
-                draw.draw_polygon(poly, side_inks[o][i], 1)
-            if top_v[o]:
-                draw.draw_polygon(uv[2 * (start + n):2 * (start + 2 * n)], top_inks[o], 1)
-            idraw.draw_polygon(outline, o + 1, 1)
-            if o in is_target:
-                alone[o] = _alone_pixels(outline)
-        id_arr = np.asarray(ids)
-        counts = np.bincount(id_arr.ravel(), minlength=len(scene.objects) + 1)
-        for k, t in enumerate(targets):
-            seen = int(counts[t + 1])
-            if seen == 0:
-                continue
-            vis_frac[k, v] = min(1.0, seen / max(alone[t], 1))
-            ys, xs = np.nonzero(id_arr == t + 1)
-            xyxy = np.array([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1], float)
-            boxes[k][v] = [round(float(c), 5) for c in
-                           xyxy_to_cxcywh(normalize(xyxy, uav_px, uav_px))]
-            j = int(np.argmin((xs - xs.mean()) ** 2 + (ys - ys.mean()) ** 2))
-            points[k][v] = [float(xs[j]) + 0.5, float(ys[j]) + 0.5]
+        for i in polys.fill_order[fill_at:polys.fill_end[v]]:
+            draw.draw_polygon(fills[i], inks[i], 1)
+        id_img = Image.new("L", (uav_px, uav_px), 0)
+        idraw = ImageDraw.Draw(id_img).draw
+        for j in range(outline_at, polys.outline_end[v]):
+            idraw.draw_polygon(outlines[j], outline_ids[j], 1)
+        fill_at, outline_at = polys.fill_end[v], polys.outline_end[v]
+        ids[v] = np.asarray(id_img)
         views.append(_jitter(img, rng, noise, amp))
-        id_buffers.append(id_arr)
+
+    targets = scene.targets
+    counts, pairs, pix_boxes, pix_points = _target_pixels(ids, targets)
+    obj = np.asarray(targets)[pairs[:, 1]]
+    alone = _alone_pixels(polys.sil[pairs[:, 0], obj], polys.sil_len[pairs[:, 0], obj],
+                          polys.sil_box[pairs[:, 0], obj])
+    vis_frac = np.zeros((len(targets), n_views))
+    boxes: list[list] = [[None] * n_views for _ in targets]
+    points: list[list] = [[None] * n_views for _ in targets]
+    norm_boxes = xyxy_to_cxcywh(normalize(pix_boxes, uav_px, uav_px)).tolist()
+    for (v, k), box, point, n_alone in zip(pairs.tolist(), norm_boxes, pix_points.tolist(),
+                                           alone.tolist(), strict=True):
+        vis_frac[k, v] = min(1.0, counts[v, k] / max(n_alone, 1))
+        boxes[k][v] = [round(c, 5) for c in box]
+        points[k][v] = point
 
     def sat_box(i: int) -> list[float]:
         p = frame.world_to_pixel(scene.objects[i].footprint)
@@ -321,4 +452,4 @@ def render_scene(scene: Scene, uav_px: int = 128, sat_px: int = 128,
             "points": points[k], "shape": obj.shape, "colour": obj.colour,
             "lookalike_sat_boxes": [sat_box(i) for i in scene.lookalikes(t)],
         })
-    return RenderedScene(satellite, views, records, id_buffers)
+    return RenderedScene(satellite, views, records, list(ids))
