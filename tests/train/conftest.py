@@ -31,3 +31,25 @@ def tiny_localizer(tiny_dataset, tmp_path_factory) -> Path:
     save_localizer(checkpoint_dir(run, 0), loc, tok)
     publish_checkpoint(run, 0, done=True)
     return run
+
+
+@pytest.fixture(scope="session")
+def oracle_run(tiny_dataset, tiny_localizer, tmp_path_factory) -> Path:
+    """Oracle trajectories of the tiny train split (3 chunks of 32 episodes)."""
+    from activegeo.train.oracle import OracleConfig, run_oracle, schedule
+
+    out = tmp_path_factory.mktemp("oracle") / "oracle"
+    run_oracle(OracleConfig(localizer=str(tiny_localizer), data=str(tiny_dataset), out=str(out),
+                            **schedule("tiny")), progress=False)
+    return out
+
+
+@pytest.fixture(scope="session")
+def sft_run(tiny_dataset, tiny_localizer, oracle_run, tmp_path_factory) -> Path:
+    """A tiny SFT run (4 epochs) on ``oracle_run``."""
+    from activegeo.train.sft import SFTConfig, schedule, train_sft
+
+    out = tmp_path_factory.mktemp("sft") / "sft"
+    train_sft(SFTConfig(oracle=str(oracle_run), localizer=str(tiny_localizer), data=str(tiny_dataset),
+                        out=str(out), **{**schedule("tiny"), "epochs": 4}), progress=False)
+    return out

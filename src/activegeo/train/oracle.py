@@ -86,6 +86,21 @@ class OracleConfig:
     """Episodes per resumable chunk (and per engine batch)."""
 
 
+# episode bounds per preset; the demo ones fit the demo's ~8 minutes of policy training
+SCHEDULES: dict[str, dict] = {
+    "tiny": {"chunk": 32},
+    "demo": {"max_episodes": 2000},
+    "paper": {},
+}
+SCHEDULES["large"] = SCHEDULES["paper"]
+
+
+def schedule(preset: str) -> dict:
+    if preset not in SCHEDULES:
+        raise UserError(f"unknown schedule preset {preset!r} (choose from {sorted(SCHEDULES)})")
+    return dict(SCHEDULES[preset])
+
+
 # --- episodes shared by the oracle, SFT validation and GRPO ------------------------------
 @dataclass
 class EpisodeSet:

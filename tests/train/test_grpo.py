@@ -1,0 +1,103 @@
+"""GRPO on the tiny preset: a few iterations with finite logs and acting clipping,
+rollouts seeded per episode, the flat decision batch, the selection rule, two gloo processes."""
+
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from activegeo.data.dataset import GeoDataset
+from activegeo.models.feature_cache import FeatureCache
+from activegeo.rollout.rewards import RewardConfig, episode_rewards
+from activegeo.train.common import latest_checkpoint
+from activegeo.train.grpo import (
+    GRPOConfig,
+    decision_batch,
+    rollout,
+    schedule,
+    select_entry,
+    train_grpo,
+)
+from activegeo.train.localizer import load_trained_localizer
+from activegeo.train.oracle import episode_set
+from activegeo.train.sft import load_trained_policy
+
+TORCHRUN = shutil.which("torchrun") or str(Path(sys.executable).with_name("torchrun"))
+LOGGED = ("charts/reward_mean", "charts/zero_var_groups", "losses/approx_kl", "charts/clipfrac", "charts/avg_views")
+
+
+def _log(run):
+    return [json.loads(line) for line in (Path(run) / "log.jsonl").read_text().splitlines()]
+
+
+def test_a_few_iterations_log_finite_values_and_clipping_acts(tiny_dataset, tiny_localizer, sft_run, tmp_path):
+    out = tmp_path / "grpo"
+    cfg = GRPOConfig(sft=str(sft_run), localizer=str(tiny_localizer), data=str(tiny_dataset), out=str(out),
+                     **{**schedule("tiny"), "lam_move": 1e-4})
+    train_grpo(cfg, progress=False)
+    rows = _log(out)
+    assert [r["step"] for r in rows] == list(range(1, 7))  # 12 episodes / 2 per batch
+    for r in rows:
+        assert all(k in r and math.isfinite(r[k]) for k in LOGGED)
+        assert r["losses/approx_kl"] >= 0 and 0 <= r["charts/zero_var_groups"] <= 1
+        assert 1 <= r["charts/avg_views"] <= 7
+    assert any(r["charts/clipfrac"] > 0 for r in rows)  # the passes after the first move the ratio
+    assert rows[-1]["losses/approx_kl"] > 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert [h["step"] for h in m["history"]] == [2, 4, 6]
+    assert m["selected_step"] == select_entry(m["history"], m["sft_val"]["avg_views"])["step"]
+    assert latest_checkpoint(out)[1]["done"]
+    trained, _ = load_trained_policy(out)
+    sft, _ = load_trained_policy(sft_run)
+    assert any(not torch.equal(a, b) for a, b in zip(trained.state_dict().values(), sft.state_dict().values(),
+                                                       strict=True))
+
+
+def test_rollouts_are_seeded_per_episode_and_batch_holds_every_decision(tiny_dataset, tiny_localizer, sft_run):
+    loc, tok, _ = load_trained_localizer(tiny_localizer)
+    ds = GeoDataset(tiny_dataset, "train")
+    eset = episode_set(ds, tok, ds.episodes[:3], "random", 0)
+    cache = FeatureCache(loc, ds, "cpu")
+    policy, _ = load_trained_policy(sft_run)
+    together = rollout(loc, cache, eset, [0, 1, 2], policy, 6, seed=0, iteration=5)
+    alone = rollout(loc, cache, eset, [2], policy, 6, seed=0, iteration=5)
+    assert [r.views for r in together[12:]] == [r.views for r in alone]
+    assert len({tuple(r.views) for r in together}) > 1  # sampling, not greedy
+    other = rollout(loc, cache, eset, [2], policy, 6, seed=0, iteration=6)
+    assert [r.views for r in other] != [r.views for r in alone] or len({tuple(r.views) for r in alone}) == 1
+    cfg = RewardConfig(lam=0.05)
+    batch = decision_batch(together, 6, cfg, None, "cpu")
+    n = sum(len(r.decisions) for r in together)
+    assert batch["state"].shape == (n, loc.state_dim) and batch["returns"].shape == (n,)
+    assert batch["group"].tolist() == [i // 6 for i, r in enumerate(together) for _ in r.decisions]
+    first = episode_rewards(together[0], cfg)
+    assert batch["returns"][0].item() == pytest.approx(first.sum())
+    assert batch["traj_return"][0].item() == pytest.approx(first.sum())
+
+
+def test_selection_keeps_views_at_most_the_sft_policys():
+    history = [{"step": 10, "miou": 0.40, "avg_views": 2.2}, {"step": 20, "miou": 0.38, "avg_views": 1.6},
+               {"step": 30, "miou": 0.37, "avg_views": 1.4}]
+    assert select_entry(history, sft_views=1.8)["step"] == 20
+    assert select_entry(history, sft_views=1.0)["step"] == 30  # none qualifies: fewest views
+
+
+@pytest.mark.skipif(not Path(TORCHRUN).exists(), reason="torchrun not installed")
+def test_two_process_gloo_run(tiny_dataset, tiny_localizer, sft_run, tmp_path):
+    out = tmp_path / "ddp"
+    proc = subprocess.run(
+        [TORCHRUN, "--nproc_per_node=2", "--master_port=29751", "-m", "activegeo.cli.main", "train", "grpo",
+         "--sft", str(sft_run), "--localizer", str(tiny_localizer), "--data", str(tiny_dataset),
+         "--out", str(out), "--preset", "tiny", "--max-episodes", "8", "--no-progress"],
+        capture_output=True, text=True, timeout=240, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert latest_checkpoint(out)[1] == {"step": 2, "dir": "ckpt-0000002", "done": True}
+    assert json.loads((out / "train_config.json").read_text())["world_size"] == 2
+    rows = _log(out)
+    assert len(rows) == 2 and all(math.isfinite(r["charts/reward_mean"]) for r in rows)

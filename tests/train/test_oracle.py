@@ -1,0 +1,113 @@
+"""Oracle trajectories on the tiny preset: what is stored agrees with the engine and the
+oracle rule, the summary with the stored IoUs, and reruns resume or do nothing."""
+
+import json
+
+import pytest
+import torch
+
+import activegeo.train.oracle as oracle_mod
+from activegeo.data.dataset import GeoDataset
+from activegeo.models.feature_cache import FeatureCache
+from activegeo.rollout.engine import run_episodes
+from activegeo.rollout.policies import OraclePolicy
+from activegeo.train.localizer import load_trained_localizer
+from activegeo.train.oracle import (
+    OracleConfig,
+    episode_prompt_specs,
+    episode_set,
+    load_trajectories,
+    run_oracle,
+    select_episodes,
+)
+from activegeo.utils.errors import UserError
+
+
+def _cfg(data, loc, out, **kw):
+    return OracleConfig(localizer=str(loc), data=str(data), out=str(out), **{"chunk": 32, **kw})
+
+
+def test_trajectories_follow_the_records_and_the_oracle_rule(oracle_run, tiny_dataset, tiny_localizer):
+    traj = load_trajectories(oracle_run)
+    t, meta = traj.tensors, traj.meta
+    E = len(t["episode_id"])
+    assert E == meta["episodes"] == len(GeoDataset(tiny_dataset, "train").episodes)
+    assert traj.num_decisions == meta["decisions"] == t["state"].shape[0]
+    # every decision is the next view taken, and Stop exactly when the oracle stopped
+    for i in range(E):
+        n = int(t["num_views"][i])
+        acts = t["action"][t["decision_episode"] == i].tolist()
+        stopped = int(t["stop_reason"][i]) == 0
+        assert acts == t["views"][i, 1:n].tolist() + ([0] if stopped else [])
+        ious = t["ious"][i, :n]
+        assert torch.isnan(t["ious"][i, n:]).all()
+        # each Continue was taken below the stop IoU for a lookahead gain above 0.015, and the
+        # lookahead IoU is the IoU the episode then got (up to batching noise)
+        assert (ious[:-1] <= 0.70 + 1e-6).all()
+        assert (ious[1:] - ious[:-1] > 0.015 - 1e-5).all()
+    # the first chunk's episodes reproduce through the engine directly
+    loc, tok, _ = load_trained_localizer(tiny_localizer)
+    ds = GeoDataset(tiny_dataset, "train")
+    eset = episode_set(ds, tok, ds.episodes[:5], "random", 0)
+    records = run_episodes(loc, FeatureCache(loc, ds, "cpu"), eset.specs, eset.prompt, OraclePolicy(),
+                           eset.sat_px)
+    for i, rec in enumerate(records):
+        assert rec.views == t["views"][i, : rec.num_views].tolist()
+    assert meta["prompts"][:5] == eset.subsets
+
+
+def test_summary_matches_the_stored_ious(oracle_run):
+    traj = load_trajectories(oracle_run)
+    t = traj.tensors
+    n = t["num_views"]
+    final = torch.stack([t["ious"][i, n[i] - 1] for i in range(len(n))])
+    s = json.loads((oracle_run / "metrics.json").read_text())
+    assert 0.0 <= s["improved_share"] <= 1.0
+    assert s["improved_share"] == pytest.approx(float((final > t["ious"][:, 0]).double().mean()))
+    assert s["avg_views"] == pytest.approx(float(n.double().mean()))
+    assert s["final_miou"] == pytest.approx(float(final.mean())) == pytest.approx(s["miou"])
+    assert {"split", "prompt", "policy", "episodes", "miou", "acc25", "acc50", "avg_views"} <= set(s)
+    assert s["policy"] == "oracle" and s == {**s, **traj.meta["summary"]}
+
+
+def test_killed_run_resumes_to_the_same_trajectories_and_rerun_is_a_noop(
+        oracle_run, tiny_dataset, tiny_localizer, tmp_path, monkeypatch):
+    real = oracle_mod.run_episodes
+    calls = []
+
+    def die_on_second_chunk(*a, **kw):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(*a, **kw)
+
+    monkeypatch.setattr(oracle_mod, "run_episodes", die_on_second_chunk)
+    out = tmp_path / "o"
+    with pytest.raises(KeyboardInterrupt):
+        run_oracle(_cfg(tiny_dataset, tiny_localizer, out), progress=False)
+    assert [p.name for p in (out / "chunks").iterdir()] == ["chunk-00000.safetensors"]
+    run_oracle(_cfg(tiny_dataset, tiny_localizer, out), progress=False)  # the missing chunks only
+    n_chunks = -(-len(GeoDataset(tiny_dataset, "train").episodes) // 32)
+    assert n_chunks >= 2 and len(calls) == 1 + n_chunks and not (out / "chunks").exists()
+    a, b = load_trajectories(oracle_run).tensors, load_trajectories(out).tensors
+    assert a.keys() == b.keys()
+    for k in a:  # NaN pads compare equal
+        assert torch.equal(a[k], b[k]) or torch.allclose(a[k], b[k], rtol=0, atol=0, equal_nan=True), k
+    run_oracle(_cfg(tiny_dataset, tiny_localizer, out), progress=False)
+    assert len(calls) == 1 + n_chunks  # finished: nothing ran
+    with pytest.raises(UserError, match="other settings"):
+        run_oracle(_cfg(tiny_dataset, tiny_localizer, out, min_gain=0.03), progress=False)
+
+
+def test_episode_prompts_are_fixed_non_empty_and_bounded_by_whole_scenes(tiny_dataset):
+    ds = GeoDataset(tiny_dataset, "train")
+    specs = episode_prompt_specs(ds.episodes, "random", 0)
+    assert specs == episode_prompt_specs(ds.episodes[::-1], "random", 0)[::-1]  # per episode, not position
+    assert len(set(specs)) > 2 and all(s for s in specs)
+    assert all(s != "L" or e.text for s, e in zip(specs, ds.episodes, strict=True))
+    assert episode_prompt_specs(ds.episodes[:2], "L+P", 0) == ["P+L", "P+L"]
+    picked = select_episodes(ds, 20, seed=1)
+    assert len(picked) == 20 and picked == sorted(picked, key=ds.episodes.index)
+    scenes = {e.scene for e in picked}
+    full = [e.scene for e in ds.episodes if e.scene in scenes]
+    assert len(full) - len(picked) < max(full.count(s) for s in scenes)  # only the last scene is cut

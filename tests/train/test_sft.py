@@ -1,0 +1,122 @@
+"""SFT on the tiny oracle trajectories: the loss falls, the kept policy is the best val
+epoch, resume is exact, and two gloo processes run it."""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+import activegeo.train.sft as sft_mod
+from activegeo.data.dataset import GeoDataset
+from activegeo.models.feature_cache import FeatureCache
+from activegeo.train.common import DistContext, latest_checkpoint
+from activegeo.train.localizer import load_trained_localizer
+from activegeo.train.oracle import select_episodes
+from activegeo.train.sft import (
+    SFTConfig,
+    best_entry,
+    closed_loop,
+    load_trained_policy,
+    schedule,
+    train_sft,
+)
+from activegeo.utils.errors import UserError
+
+TORCHRUN = shutil.which("torchrun") or str(Path(sys.executable).with_name("torchrun"))
+
+
+def _cfg(data, loc, oracle, out, **kw):
+    return SFTConfig(oracle=str(oracle), localizer=str(loc), data=str(data), out=str(out),
+                     **{**schedule("tiny"), **kw})
+
+
+def _log(run):
+    return [json.loads(line) for line in (Path(run) / "log.jsonl").read_text().splitlines()]
+
+
+def test_loss_falls_and_the_kept_policy_is_the_best_val_epoch(sft_run, tiny_dataset, tiny_localizer):
+    rows = _log(sft_run)
+    assert [r["step"] for r in rows] == [1, 2, 3, 4]
+    assert rows[-1]["losses/loss"] < rows[0]["losses/loss"]
+    assert all(r["losses/loss"] == pytest.approx(r["losses/stop_bce"] + r["losses/view_ce"]) for r in rows)
+    m = json.loads((sft_run / "metrics.json").read_text())
+    history = m["history"]
+    assert [h["miou"] for h in history] == [r["val/miou"] for r in rows]
+    assert m["selected_step"] == best_entry(history)["step"]
+    assert all(h["miou"] <= m["miou"] for h in history)
+    assert m["split"] == "val" and m["policy"] == "sft" and m["prompt"] == "P+B+L"
+    # the saved best policy reproduces its val result closed-loop
+    loc, tok, _ = load_trained_localizer(tiny_localizer)
+    val = GeoDataset(tiny_dataset, "val")
+    policy, cfg = load_trained_policy(sft_run)
+    again = closed_loop(loc, tok, val, select_episodes(val, cfg["val_max_episodes"], 0), policy, "P+B+L",
+                        FeatureCache(loc, val, "cpu"), DistContext())
+    assert again["miou"] == pytest.approx(m["miou"], abs=1e-9)
+    assert again["avg_views"] == pytest.approx(m["avg_views"])
+    assert latest_checkpoint(sft_run)[1] == {"step": 4, "dir": "ckpt-0000004", "done": True}
+
+
+def test_best_entry_breaks_ties_by_fewer_views():
+    history = [{"step": 1, "miou": 0.30, "avg_views": 2.0}, {"step": 2, "miou": 0.30, "avg_views": 1.5},
+               {"step": 3, "miou": 0.29, "avg_views": 1.0}]
+    assert best_entry(history)["step"] == 2
+
+
+def test_resume_after_interruption_gives_the_same_weights(tiny_dataset, tiny_localizer, oracle_run, tmp_path,
+                                                          monkeypatch):
+    full = tmp_path / "full"
+    train_sft(_cfg(tiny_dataset, tiny_localizer, oracle_run, full), progress=False)
+    steps_per_epoch = -(-json.loads((oracle_run / "trajectories.json").read_text())["decisions"] // 32)
+    real = sft_mod.check_finite
+
+    def crash_in_epoch_2(loss, step, run):
+        if step == steps_per_epoch + 1:
+            raise UserError("simulated crash", run)
+        real(loss, step, run)
+
+    part = tmp_path / "part"
+    monkeypatch.setattr(sft_mod, "check_finite", crash_in_epoch_2)
+    with pytest.raises(UserError, match="simulated crash"):
+        train_sft(_cfg(tiny_dataset, tiny_localizer, oracle_run, part), progress=False)
+    assert latest_checkpoint(part)[1]["step"] == 1
+    monkeypatch.setattr(sft_mod, "check_finite", real)
+    with pytest.raises(UserError, match="pass --resume"):
+        train_sft(_cfg(tiny_dataset, tiny_localizer, oracle_run, part), progress=False)
+    train_sft(_cfg(tiny_dataset, tiny_localizer, oracle_run, part, resume=True), progress=False)
+    for sub in (latest_checkpoint(full)[0].name, "best"):
+        a, b = load_file(str(full / sub / "model.safetensors")), load_file(str(part / sub / "model.safetensors"))
+        assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a), sub
+    assert json.loads((full / "metrics.json").read_text()) == json.loads((part / "metrics.json").read_text())
+
+
+def test_refuses_trajectories_of_another_localizer(tiny_dataset, oracle_run, tmp_path):
+    other = tmp_path / "loc"
+    shutil.copytree(Path(json.loads((oracle_run / "trajectories.json").read_text())["localizer"]), other)
+    ckpt = latest_checkpoint(other)[0]
+    meta = json.loads((ckpt / "config.json").read_text())
+    meta["weights_sha256"] = "0" * 64  # another model as far as the identity check goes
+    (ckpt / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(UserError, match="another localizer"):
+        train_sft(_cfg(tiny_dataset, other, oracle_run, tmp_path / "x"), progress=False)
+
+
+@pytest.mark.skipif(not Path(TORCHRUN).exists(), reason="torchrun not installed")
+def test_two_process_gloo_run(tiny_dataset, tiny_localizer, oracle_run, tmp_path):
+    out = tmp_path / "ddp"
+    proc = subprocess.run(
+        [TORCHRUN, "--nproc_per_node=2", "--master_port=29741", "-m", "activegeo.cli.main", "train", "sft",
+         "--oracle", str(oracle_run), "--localizer", str(tiny_localizer), "--data", str(tiny_dataset),
+         "--out", str(out), "--preset", "tiny", "--epochs", "2", "--no-progress"],
+        capture_output=True, text=True, timeout=240, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert latest_checkpoint(out)[1] == {"step": 2, "dir": "ckpt-0000002", "done": True}
+    assert json.loads((out / "train_config.json").read_text())["world_size"] == 2
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["episodes"] == 16 and len(m["history"]) == 2
+    assert "selected step" in proc.stdout
