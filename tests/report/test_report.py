@@ -164,9 +164,24 @@ def test_header_names_preset_and_episodes(report):
     assert f"test: {EPISODES} episodes, zeroshot: {zeroshot} episodes" in report.html
 
 
+def _small_run(report, tmp_path: Path, names: list[str]) -> Path:
+    """A run folder with a copy of some of the fake evaluations and the same data."""
+    run = tmp_path / "run"
+    for name in names:
+        shutil.copytree(report.run_dir / "eval" / name, run / "eval" / name)
+    (run / "data").symlink_to(report.run_dir / "data")
+    return run
+
+
 def test_cli_writes_to_out_and_rejects_a_missing_eval_folder(report, tmp_path, capsys):
-    assert main(["report", str(report.run_dir), "--out", str(tmp_path / "r"), "--max-gallery", "0"]) == 0
-    assert (tmp_path / "r" / "index.html").is_file()
+    run = _small_run(report, tmp_path, ["passive-zs", report.best_learned])
+    (tmp_path / "r").mkdir()
+    (tmp_path / "r" / "notes.png").write_bytes(b"not ours")
+    assert main(["report", str(run), "--out", str(tmp_path / "r"), "--max-gallery", "1"]) == 0
+    assert len(list((tmp_path / "r").glob("improved-*.png"))) == 1
+    # a rerun without a gallery drops the old strips from the folder, never the user's files
+    assert main(["report", str(run), "--out", str(tmp_path / "r"), "--max-gallery", "0"]) == 0
+    assert (tmp_path / "r" / "index.html").is_file() and (tmp_path / "r" / "notes.png").is_file()
     assert not list((tmp_path / "r").glob("improved-*.png"))
 
     assert main(["report", str(tmp_path / "nowhere")]) == 2
@@ -179,9 +194,7 @@ def test_cli_writes_to_out_and_rejects_a_missing_eval_folder(report, tmp_path, c
 
 
 def test_an_episode_not_in_the_dataset_names_the_line(report, tmp_path):
-    run = tmp_path / "run"
-    shutil.copytree(report.run_dir / "eval", run / "eval")
-    (run / "data").symlink_to(report.run_dir / "data")
+    run = _small_run(report, tmp_path, [report.best_learned])
     path = run / "eval" / report.best_learned / "episodes.jsonl"
     lines = path.read_text().splitlines()
     row = json.loads(lines[1])
@@ -190,3 +203,12 @@ def test_an_episode_not_in_the_dataset_names_the_line(report, tmp_path):
     path.write_text("\n".join(lines) + "\n")
     with pytest.raises(UserError, match=r"episodes\.jsonl:2: episode 99999"):
         write_report(run, max_gallery=1)
+
+
+def test_baselines_only_give_no_histograms_and_no_gallery(report, tmp_path):
+    run = _small_run(report, tmp_path, ["passive-zs", "fixed2-test"])
+    html = write_report(run).read_text()
+    assert "No learned or oracle policy took a second view." in html
+    assert "no gallery" in html
+    assert sorted(p.name for p in (run / "report").glob("*.png")) == [
+        "accuracy-vs-views.png", "iou-per-step-test-PBL.png", "iou-per-step-zeroshot-PB.png"]

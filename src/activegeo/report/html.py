@@ -19,6 +19,9 @@ from activegeo.report.gallery import FAIL_IOU, draw_strip, join_episodes, select
 from activegeo.report.results import Evaluation, gallery_source, group_key, load_evaluations
 from activegeo.utils.io import atomic_write_text, read_json
 
+# every PNG name write_report makes
+STALE_PATTERNS = ("accuracy-vs-views.png", "iou-per-step-*.png", "views-*.png", "improved-ep*.png",
+                  "failed-ep*.png")
 CSS = """
 body { font-family: system-ui, sans-serif; margin: 24px auto; max-width: 1320px; color: #222; }
 h1 { margin-bottom: 4px; } h2 { border-bottom: 1px solid #ccc; padding-bottom: 3px; margin-top: 32px; }
@@ -128,13 +131,11 @@ def _histograms(evals: list[Evaluation], grid: ViewpointGrid | None, out: Path) 
     return "<div class='figs'>" + "\n".join(parts) + "</div>"
 
 
-def _gallery(evals: list[Evaluation], data_root: Path | None, out: Path, max_gallery: int) -> str:
-    source = gallery_source(evals)
+def _gallery(source: Evaluation | None, ds: GeoDataset | None, out: Path, max_gallery: int) -> str:
     if source is None:
         return "<p>No learned or oracle policy was evaluated, so there is no gallery.</p>"
-    if data_root is None:
+    if ds is None:
         return "<p>The dataset was not found, so there is no gallery.</p>"
-    ds = GeoDataset(data_root, source.split)
     improved, failed = select(join_episodes(source, ds), max_gallery)
     html = [f"<p>Episodes of <b>{escape(source.label)}</b> ({escape(figures.group_name(source.group))}). "
             "Satellite: ground truth green (dashed), the box after step s coloured and numbered s; the prompt "
@@ -161,9 +162,9 @@ def write_report(run_dir: Path, out: Path | None = None, max_gallery: int = 6) -
     out = Path(out) if out is not None else run_dir / "report"
     out.mkdir(parents=True, exist_ok=True)
     data_root = _data_root(run_dir, evals)
-    grid = None
-    if data_root is not None and (data_root / "manifest.json").is_file():
-        grid = GeoDataset(data_root, evals[0].split).grid
+    source = gallery_source(evals)
+    # one split is opened: the gallery's (its manifest also gives the viewpoint grid)
+    ds = GeoDataset(data_root, (source or evals[0]).split) if data_root is not None else None
 
     accuracy = figures.accuracy_vs_views(evals, out / "accuracy-vs-views.png")
     steps = []
@@ -182,14 +183,24 @@ def write_report(run_dir: Path, out: Path | None = None, max_gallery: int = 6) -
         "<p class='meta'>Viewpoint grid seen from above: ring r (elevation written on it) at radius r, "
         "north up, azimuth clockwise; marker area and colour = share of the episodes that took that "
         "step; the three most chosen views are labelled id: share.</p>",
-        _histograms(evals, grid, out),
+        _histograms(evals, ds.grid if ds is not None else None, out),
         "<h2>4. IoU per step</h2>",
         "<p class='meta'>mIoU after each observation over the episodes still running at that step.</p>",
         "<div class='figs'>" + "\n".join(steps) + "</div>",
-        "<h2>5. Gallery</h2>", _gallery(evals, data_root, out, max_gallery),
+        "<h2>5. Gallery</h2>", _gallery(source, ds, out, max_gallery),
     ]
     page = ("<!DOCTYPE html>\n<html lang='en'><head><meta charset='utf-8'><title>ActiveGeo report</title>"
             f"<style>{CSS}</style></head><body>\n" + "\n".join(body) + "\n</body></html>\n")
     index = out / "index.html"
     atomic_write_text(index, page)
+    _remove_stale(out, set(re.findall(r'data-file="([^"]+)"', page)))
     return index
+
+
+def _remove_stale(out: Path, keep: set[str]) -> None:
+    """Delete report PNGs of an earlier run that this page no longer shows (only names this
+    module writes, so other files in ``--out`` are left alone)."""
+    for pattern in STALE_PATTERNS:
+        for path in out.glob(pattern):
+            if path.name not in keep:
+                path.unlink()
