@@ -15,12 +15,12 @@ import pytest
 from PIL import Image
 
 from activegeo.cli.main import main
-from activegeo.data.dataset import GeoDataset
+from activegeo.data.dataset import Episode, GeoDataset
 from activegeo.eval.metrics import summarize, view_histograms
 from activegeo.eval.run import miou_by_step
 from activegeo.geometry.boxes import iou
 from activegeo.report.figures import ACCURACY_SIZE, HISTOGRAM_SIZE, IOU_STEP_SIZE
-from activegeo.report.gallery import strip_size
+from activegeo.report.gallery import GalleryItem, select, strip_size
 from activegeo.report.html import write_report
 from activegeo.utils.errors import UserError
 
@@ -124,14 +124,16 @@ def test_table_has_one_row_per_evaluation_with_its_numbers(report):
                      "oracle-test", "passive-zs"]
     assert report.html.index("test · P+B+L") < report.html.index("zeroshot · P+B")
     # the best non-oracle mIoU of each group is bold
+    # (the zero-shot group has one method: nothing to single out)
     bold = {n for n, r in rows.items() if "<b>" in r}
     tests = [n for n, m in report.evals.items() if m["split"] == "test" and n != "oracle-test"]
-    assert bold == {max(tests, key=lambda n: report.evals[n]["miou"]), "passive-zs"}
+    assert bold == {max(tests, key=lambda n: report.evals[n]["miou"])}
 
 
 def test_figures_have_their_sizes(report):
     out = report.index.parent
-    assert _png_size((out / "accuracy-vs-views.png").read_bytes()) == ACCURACY_SIZE
+    for name in ("accuracy-vs-views-test.png", "accuracy-vs-views-zeroshot.png"):
+        assert _png_size((out / name).read_bytes()) == ACCURACY_SIZE
     for name in ("iou-per-step-test-PBL.png", "iou-per-step-zeroshot-PB.png"):
         assert _png_size((out / name).read_bytes()) == IOU_STEP_SIZE
     # view histograms for the learned and oracle policies only (those that took a 2nd view)
@@ -145,12 +147,14 @@ def test_gallery_shows_the_best_learned_policy(report):
     out = report.index.parent
     m = report.evals[report.best_learned]
     rows = {r["episode"]: r for r in m["rows"]}
+    ds = GeoDataset(report.run_dir / "data", "test")
+    assert len({(e.scene, e.target) for e in ds.episodes[:EPISODES]}) == 1  # so no spreading
     gains = sorted((r["ious"][-1] - r["ious"][0], -e) for e, r in rows.items())
     improved = [-e for g, e in reversed(gains) if g > 0][:3]
-    failed = sorted((r["ious"][-1], e) for e, r in rows.items() if r["ious"][-1] < 0.25)[:3]
+    failed = sorted((r["ious"][-1], -len(r["views"]), e) for e, r in rows.items() if r["ious"][-1] < 0.25)[:3]
     assert f"Episodes of <b>{m['label']}</b>" in report.html
     assert sorted(p.name for p in out.glob("improved-*.png")) == sorted(f"improved-ep{e}.png" for e in improved)
-    assert sorted(p.name for p in out.glob("failed-*.png")) == sorted(f"failed-ep{e}.png" for _, e in failed)
+    assert sorted(p.name for p in out.glob("failed-*.png")) == sorted(f"failed-ep{e}.png" for *_, e in failed)
     assert failed and improved
     for e in improved:
         size = _png_size((out / f"improved-ep{e}.png").read_bytes())
@@ -211,4 +215,16 @@ def test_baselines_only_give_no_histograms_and_no_gallery(report, tmp_path):
     assert "No learned or oracle policy took a second view." in html
     assert "no gallery" in html
     assert sorted(p.name for p in (run / "report").glob("*.png")) == [
-        "accuracy-vs-views.png", "iou-per-step-test-PBL.png", "iou-per-step-zeroshot-PB.png"]
+        "accuracy-vs-views-test.png", "accuracy-vs-views-zeroshot.png", "iou-per-step-test-PBL.png", "iou-per-step-zeroshot-PB.png"]
+
+
+def test_select_spreads_over_targets():
+    def item(episode, target, ious):
+        return GalleryItem({"ious": ious, "views": list(range(1, len(ious) + 1))},
+                           Episode(episode, "s0", target, 1))
+
+    items = [item(0, 0, [0.1, 0.9]), item(1, 0, [0.1, 0.8]), item(2, 1, [0.3, 0.4]),
+             item(3, 1, [0.0, 0.1, 0.2]), item(4, 0, [0.2]), item(5, 0, [0.0, 0.1])]
+    improved, failed = select(items, 3)
+    assert [i.episode.episode for i in improved] == [0, 3, 1]  # target 1 before a 2nd of target 0
+    assert [i.episode.episode for i in failed] == [5, 3, 4]  # lowest final IoU, longer first on ties

@@ -1,8 +1,8 @@
 """The report's summary figures (matplotlib; the package selects the Agg backend), each
 saved atomically as a PNG of a fixed pixel size (``*_SIZE`` = (width, height) at ``DPI``).
 
-- ``accuracy_vs_views``: mIoU and Acc@.50 against Avg. Views, one point per evaluation,
-  GRPO runs of one split/prompt joined in order of lambda.
+- ``accuracy_vs_views``: mIoU and Acc@.50 against Avg. Views, one point per evaluation of a
+  split, GRPO runs of one prompt setting joined in order of lambda.
 - ``view_histogram_figure``: where one policy looks at steps 2 and 3, drawn on the ring
   layout of the viewpoint grid (ring r = circle of radius r, azimuth from north clockwise).
 - ``iou_per_step_figure``: mIoU after each observation, one curve per policy of a group.
@@ -46,37 +46,46 @@ def group_name(group: tuple[str, str]) -> str:
     return f"{group[0]} · {group[1]}"
 
 
+def point_text(e: Evaluation) -> str:
+    """Label of an evaluation's point: its row name, or ``λ=…`` for an unnamed GRPO run."""
+    if e.lam is not None and not e.metrics.get("label"):
+        return f"λ={e.lam:g}"
+    return e.label
+
+
 def accuracy_vs_views(evals: Sequence[Evaluation], path: Path) -> Path:
-    """Two panels (mIoU, Acc@.50) over Avg. Views; colour = split/prompt group, marker =
-    policy kind; GRPO runs (metrics ``lam``) of a group joined and labelled with lambda."""
+    """Two panels (mIoU, Acc@.50) over Avg. Views for the evaluations of one split; colour =
+    prompt setting, marker = policy kind; GRPO runs (metrics ``lam``) of a prompt joined in
+    order of lambda.  Points that coincide share one label ("a / b")."""
     fig, axes = _figure(ACCURACY_SIZE, ncols=2)
     groups = list(dict.fromkeys(e.group for e in evals))
     colours = {g: plt.cm.tab10(i % 10) for i, g in enumerate(groups)}
     for ax, key, name in zip(axes, ("miou", "acc50"), ("mIoU", "Acc@.50"), strict=True):
+        labels: dict[tuple[float, float], list[str]] = {}
         for g in groups:
             members = [e for e in evals if e.group == g]
             for e in members:
-                ax.scatter(e.metrics["avg_views"], e.metrics[key], color=colours[g],
-                           marker=KIND_MARKERS[e.kind], s=90 if e.kind == "oracle" else 45,
-                           edgecolor="black", linewidth=0.5, zorder=3)
-                text = f"λ={e.lam:g}" if e.lam is not None else e.label
-                ax.annotate(text, (e.metrics["avg_views"], e.metrics[key]), xytext=(4, 4),
-                            textcoords="offset points", fontsize=7, color=colours[g])
+                xy = (round(float(e.metrics["avg_views"]), 3), round(float(e.metrics[key]), 3))
+                ax.scatter(*xy, color=colours[g], marker=KIND_MARKERS[e.kind],
+                           s=90 if e.kind == "oracle" else 45, edgecolor="black", linewidth=0.5, zorder=3)
+                labels.setdefault(xy, []).append(point_text(e))
             grpo = sorted((e for e in members if e.lam is not None), key=lambda e: e.lam)
             if len(grpo) > 1:
                 ax.plot([e.metrics["avg_views"] for e in grpo], [e.metrics[key] for e in grpo],
                         color=colours[g], linewidth=1.2, zorder=2)
+        for xy, names in labels.items():
+            ax.annotate(" / ".join(names), xy, xytext=(4, 4), textcoords="offset points", fontsize=7)
         ax.set_xlabel("Avg. Views (initial view included)")
         ax.set_ylabel(name)
-        ax.set_title(f"{name} vs views")
+        ax.set_title(f"{evals[0].split}: {name} vs views")
         ax.grid(alpha=0.3)
         ax.margins(x=0.15, y=0.15)
-    handles = [plt.Line2D([], [], color=colours[g], marker="o", linestyle="", label=group_name(g))
+    handles = [plt.Line2D([], [], color=colours[g], marker="o", linestyle="", label=f"prompt {g[1]}")
                for g in groups]
     handles += [plt.Line2D([], [], color="grey", marker=m, linestyle="", label=k)
                 for k, m in KIND_MARKERS.items()]
     axes[1].legend(handles=handles, fontsize=7, loc="center left", bbox_to_anchor=(1.02, 0.5))
-    fig.subplots_adjust(left=0.06, right=0.83, bottom=0.13, top=0.91, wspace=0.22)
+    fig.subplots_adjust(left=0.06, right=0.85, bottom=0.13, top=0.91, wspace=0.22)
     return save_figure(fig, path)
 
 

@@ -70,12 +70,24 @@ def join_episodes(evaluation: Evaluation, ds: GeoDataset) -> list[GalleryItem]:
 
 
 def select(items: Sequence[GalleryItem], max_items: int) -> tuple[list[GalleryItem], list[GalleryItem]]:
-    """(improved, failed): the largest positive gains (final - first IoU), and the lowest
-    final IoUs under ``FAIL_IOU``; ties broken by episode id."""
+    """(improved, failed), at most ``max_items`` each: the largest positive gains (final -
+    first IoU), and final IoUs under ``FAIL_IOU`` (lowest first, more views first); one
+    episode per target before a second of any, ties broken by episode id."""
     improved = sorted((i for i in items if i.gain > 0), key=lambda i: (-i.gain, i.episode.episode))
     failed = sorted((i for i in items if i.row["ious"][-1] < FAIL_IOU),
-                    key=lambda i: (i.row["ious"][-1], i.episode.episode))
-    return improved[:max_items], failed[:max_items]
+                    key=lambda i: (i.row["ious"][-1], -len(i.row["views"]), i.episode.episode))
+    return _spread(improved, max_items), _spread(failed, max_items)
+
+
+def _spread(ranked: list[GalleryItem], n: int) -> list[GalleryItem]:
+    """The first ``n`` of ``ranked`` taking each (scene, target) once before repeating one
+    (many episodes share a target: a gallery of one target says little)."""
+    seen, first, rest = set(), [], []
+    for item in ranked:
+        key = (item.episode.scene, item.episode.target)
+        (rest if key in seen else first).append(item)
+        seen.add(key)
+    return (first + rest)[:n]
 
 
 def _rect(ax, box, colour, width=1.5, style="-", zorder=2, outline=False):

@@ -20,7 +20,7 @@ from activegeo.report.results import Evaluation, gallery_source, group_key, load
 from activegeo.utils.io import atomic_write_text, read_json
 
 # every PNG name write_report makes
-STALE_PATTERNS = ("accuracy-vs-views.png", "iou-per-step-*.png", "views-*.png", "improved-ep*.png",
+STALE_PATTERNS = ("accuracy-vs-views-*.png", "iou-per-step-*.png", "views-*.png", "improved-ep*.png",
                   "failed-ep*.png")
 CSS = """
 body { font-family: system-ui, sans-serif; margin: 24px auto; max-width: 1320px; color: #222; }
@@ -74,14 +74,16 @@ def metrics_table(evals: list[Evaluation]) -> str:
     groups = sorted({e.group for e in evals}, key=group_key)
     for g in groups:
         members = [e for e in evals if e.group == g]
-        best = max((e.metrics["miou"] for e in members if e.kind != "oracle"), default=None)
+        methods = {e.metrics["miou"] for e in members if e.kind != "oracle"}
+        best = max(methods) if len(methods) > 1 else None  # nothing to single out in a tie of all
         rows.append(f"<tr class='group'><th colspan='7'>{escape(figures.group_name(g))}</th></tr>")
         for e in members:
             m = e.metrics
             miou = f"{_num(m['miou'])} ± {_num(m.get('miou_se'))}"
             if e.kind != "oracle" and m["miou"] == best:
                 miou = f"<b>{miou}</b>"
-            name = e.label + (" (uses ground truth)" if e.kind == "oracle" else "")
+            told = "GT" in e.label or "ground truth" in e.label
+            name = e.label + (" (uses ground truth)" if e.kind == "oracle" and not told else "")
             rows.append(
                 f"<tr class='eval {e.kind}' data-eval='{escape(e.name)}'><td class='name'>{escape(name)}</td>"
                 f"<td>{miou}</td><td>{_num(m['acc25'])}</td><td>{_num(m['acc50'])}</td>"
@@ -166,7 +168,11 @@ def write_report(run_dir: Path, out: Path | None = None, max_gallery: int = 6) -
     # one split is opened: the gallery's (its manifest also gives the viewpoint grid)
     ds = GeoDataset(data_root, (source or evals[0]).split) if data_root is not None else None
 
-    accuracy = figures.accuracy_vs_views(evals, out / "accuracy-vs-views.png")
+    accuracy = []
+    for split in dict.fromkeys(e.split for e in evals):
+        path = figures.accuracy_vs_views([e for e in evals if e.split == split],
+                                         out / f"accuracy-vs-views-{_safe(split)}.png")
+        accuracy.append(_figure(path, escape(split)))
     steps = []
     for g in sorted({e.group for e in evals}, key=group_key):
         path = figures.iou_per_step_figure([e for e in evals if e.group == g],
@@ -177,11 +183,12 @@ def write_report(run_dir: Path, out: Path | None = None, max_gallery: int = 6) -
         "<h1>ActiveGeo report</h1>", _header(run_dir, data_root, evals),
         "<h2>1. Metrics</h2>", metrics_table(evals),
         "<h2>2. Accuracy vs views</h2>",
-        _figure(accuracy, "One point per evaluation; GRPO runs of one split/prompt (λ = view cost) are "
-                          "joined in order of λ. Marker: o baseline, ▲ learned, ★ oracle."),
+        "<p class='meta'>One point per evaluation, one figure per split; GRPO runs of one prompt setting "
+        "(λ = view cost) are joined in order of λ. Marker: o baseline, ▲ learned, ★ oracle.</p>",
+        *accuracy,
         "<h2>3. Where the policies look (steps 2 and 3)</h2>",
-        "<p class='meta'>Viewpoint grid seen from above: ring r (elevation written on it) at radius r, "
-        "north up, azimuth clockwise; marker area and colour = share of the episodes that took that "
+        "<p class='meta'>Viewpoint grid seen from above: ring r at radius r (ring 1, the highest "
+        "elevation, innermost), north up, azimuth clockwise; marker area and colour = share of the episodes that took that "
         "step; the three most chosen views are labelled id: share.</p>",
         _histograms(evals, ds.grid if ds is not None else None, out),
         "<h2>4. IoU per step</h2>",
