@@ -56,7 +56,7 @@ def point_text(e: Evaluation) -> str:
 def accuracy_vs_views(evals: Sequence[Evaluation], path: Path) -> Path:
     """Two panels (mIoU, Acc@.50) over Avg. Views for the evaluations of one split; colour =
     prompt setting, marker = policy kind; GRPO runs (metrics ``lam``) of a prompt joined in
-    order of lambda.  Points that coincide share one label ("a / b")."""
+    order of lambda.  Points that coincide share one label (names stacked)."""
     fig, axes = _figure(ACCURACY_SIZE, ncols=2)
     groups = list(dict.fromkeys(e.group for e in evals))
     colours = {g: plt.cm.tab10(i % 10) for i, g in enumerate(groups)}
@@ -74,12 +74,14 @@ def accuracy_vs_views(evals: Sequence[Evaluation], path: Path) -> Path:
                 ax.plot([e.metrics["avg_views"] for e in grpo], [e.metrics[key] for e in grpo],
                         color=colours[g], linewidth=1.2, zorder=2)
         for xy, names in labels.items():
-            ax.annotate(" / ".join(names), xy, xytext=(4, 4), textcoords="offset points", fontsize=7)
+            ax.annotate("\n".join(names), xy, xytext=(4, 4), textcoords="offset points", fontsize=7)
         ax.set_xlabel("Avg. Views (initial view included)")
         ax.set_ylabel(name)
         ax.set_title(f"{evals[0].split}: {name} vs views")
         ax.grid(alpha=0.3)
-        ax.margins(x=0.15, y=0.15)
+        ax.margins(x=0.15)
+        top = max(0.1, 1.2 * max(float(e.metrics[key]) for e in evals))
+        ax.set_ylim(-0.04 * top, top)  # a little room below 0 so markers at 0 show whole
     handles = [plt.Line2D([], [], color=colours[g], marker="o", linestyle="", label=f"prompt {g[1]}")
                for g in groups]
     handles += [plt.Line2D([], [], color="grey", marker=m, linestyle="", label=k)
