@@ -70,80 +70,73 @@ def _hull(points: np.ndarray) -> np.ndarray:
 _INK = ImageDraw.Draw(Image.new("RGB", (1, 1))).draw.draw_ink
 
 
-def _shade(rgb, normals: np.ndarray, sun: np.ndarray) -> list[tuple[int, int, int]]:
-    """Lambertian colours of faces with unit ``normals`` (k, 3)."""
-    k = AMBIENT + DIFFUSE * np.maximum(0.0, normals @ sun)
-    return [tuple(c) for c in np.minimum(255, np.multiply.outer(k, rgb)).astype(int).tolist()]
-
-
 class _Group:
-    """Objects with the same side count ``n``, as rows of ``_Geometry``'s flat arrays:
-    ``objects`` (G,) indices; ``bottom`` / ``top`` (G, n) vertex rows; ``faces`` (G, n)
-    side-face rows (face i joins vertices i and i + 1)."""
+    """Objects with the same side count ``n``: ``objects`` (G,) indices, ``start`` (G,) the
+    row of each one's first vertex in ``_Geometry.verts`` (n bottom then n top vertices)
+    and ``faces`` (G, n) its side-face rows (face i joins vertices i and i + 1)."""
 
-    def __init__(self, objects: list[int], spans: list[tuple[int, int]], face_start: np.ndarray):
-        self.objects = np.asarray(objects)
-        self.n = spans[objects[0]][1]
-        steps = np.arange(self.n)
-        self.bottom = np.array([spans[o][0] for o in objects])[:, None] + steps
-        self.top = self.bottom + self.n
-        self.faces = face_start[self.objects][:, None] + steps
+    def __init__(self, objects: np.ndarray, n: int, vert_start: np.ndarray,
+                 face_start: np.ndarray):
+        self.objects, self.n = objects, n
+        self.start = vert_start[objects]
+        self.faces = face_start[objects][:, None] + np.arange(n)
 
 
 class _Geometry:
-    """View-independent arrays of a scene: all vertices in one array for batched projection
-    (per object its n bottom then n top vertices, then the shadow outlines), face normals
-    and mid-points, inks, and the objects grouped by side count."""
+    """View-independent arrays of a scene (F side faces, one per footprint vertex):
+    ``verts`` (2F, 3), per object its n bottom then n top vertices, for batched
+    projection; face ``normals`` / ``mids`` (F, 2) and ``side_inks`` (F,); per object
+    ``top_colours`` / ``top_inks``, ``centres`` (O, 2), ``heights`` (O,); ``shadows``: one
+    ground polygon (k, 2) per object; the objects grouped by side count."""
 
     def __init__(self, scene: Scene):
+        objs = scene.objects
         sun = scene.sun / np.linalg.norm(scene.sun)
-        verts, self.spans, side_inks, self.top_colours = [], [], [], []
-        mids, normals, shadows = [], [], []
-        off = 0
-        for o in scene.objects:
-            fp = o.footprint
-            n = len(fp)
-            verts += [np.c_[fp, np.zeros(n)], np.c_[fp, np.full(n, o.height)]]
-            self.spans.append((off, n))
-            off += 2 * n
-            edge = np.roll(fp, -1, axis=0) - fp
-            nrm = np.c_[edge[:, 1], -edge[:, 0]] / np.linalg.norm(edge, axis=1, keepdims=True)
-            mids.append(fp + edge / 2)
-            normals.append(nrm)
-            rgb = COLOURS[o.colour]
-            side_inks += [_INK(c) for c in _shade(rgb, np.c_[nrm, np.zeros(n)], sun)]
-            self.top_colours += _shade(rgb, np.array([[0.0, 0.0, 1.0]]), sun)
-            shift = -o.height * sun[:2] / max(sun[2], 0.2)
-            shadows.append(_hull(np.r_[fp, fp + shift]))
-        self.object_verts = off
-        self.shadow_spans = []
-        for h in shadows:
-            verts.append(np.c_[h, np.zeros(len(h))])
-            self.shadow_spans.append((off, len(h)))
-            off += len(h)
-        self.verts = np.concatenate(verts)
-        self.mids = np.concatenate(mids)
-        self.normals = np.concatenate(normals)
-        self.side_inks = np.array(side_inks)
+        sides = np.array([len(o.footprint) for o in objs])
+        fp = np.concatenate([o.footprint for o in objs])
+        self.face_start = np.cumsum(sides) - sides
+        owner = np.repeat(np.arange(len(objs)), sides)
+        ahead = np.arange(len(fp)) + 1
+        ahead[self.face_start + sides - 1] = self.face_start          # last edge closes the loop
+        edge = fp[ahead] - fp
+        self.normals = np.stack([edge[:, 1], -edge[:, 0]], 1) / np.linalg.norm(edge, axis=1, keepdims=True)
+        self.mids = fp + edge / 2
+        self.heights = np.array([o.height for o in objs])
+        self.centres = np.array([o.centre for o in objs])
+        vert_start = 2 * self.face_start
+        bottom = np.arange(len(fp)) + self.face_start[owner]
+        self.verts = np.zeros((2 * len(fp), 3))
+        self.verts[bottom, :2] = self.verts[bottom + sides[owner], :2] = fp
+        self.verts[bottom + sides[owner], 2] = self.heights[owner]
+
+        rgb = np.array([COLOURS[o.colour] for o in objs], float)
+        lit = AMBIENT + DIFFUSE * np.maximum(0.0, self.normals[:, 0] * sun[0]
+                                             + self.normals[:, 1] * sun[1])
+        side = np.minimum(255, rgb[owner] * lit[:, None]).astype(int)
+        top = np.minimum(255, rgb * (AMBIENT + DIFFUSE * max(0.0, sun[2]))).astype(int)
+        self.side_inks = np.array([_INK(tuple(c)) for c in side.tolist()])
+        self.top_colours = [tuple(c) for c in top.tolist()]
         self.top_inks = np.array([_INK(c) for c in self.top_colours])
-        self.centres = np.array([o.centre for o in scene.objects])
-        self.heights = np.array([o.height for o in scene.objects])
-        self.face_start = np.cumsum([0] + [n for _, n in self.spans])[:-1]
-        by_sides: dict[int, list[int]] = {}
-        for o in scene.objects:
-            by_sides.setdefault(len(o.footprint), []).append(o.index)
-        self.groups = [_Group(objs, self.spans, self.face_start) for objs in by_sides.values()]
+        self.shadows = []
+        for o, start, n in zip(objs, self.face_start, sides, strict=True):
+            f = fp[start:start + n]
+            self.shadows.append(_hull(np.concatenate([f, f - o.height * sun[:2] / max(sun[2], 0.2)])))
+        self.groups = [_Group(np.flatnonzero(sides == n), int(n), vert_start, self.face_start)
+                       for n in np.unique(sides)]
 
 
 def _ground_texture(scene: Scene, geo: _Geometry, rng: np.random.Generator,
                     shadows: bool) -> Image.Image:
     cfg = scene.config
-    base = np.array(GROUND[cfg.ground], float)
     low = Image.fromarray(rng.integers(0, 256, size=(10, 10, 3), dtype=np.uint8))
-    low = np.asarray(low.resize((TEXTURE_PX, TEXTURE_PX), Image.BILINEAR), float) / 255 - 0.5
-    fine = rng.normal(0, 6, size=(TEXTURE_PX, TEXTURE_PX, 1))
-    tex = np.clip(base + 40 * low + fine, 0, 255).astype(np.uint8)
-    img = Image.fromarray(tex)
+    # base + 40 * (low / 255 - 0.5) + fine, in place: temporaries of this size cost more
+    tex = np.asarray(low.resize((TEXTURE_PX, TEXTURE_PX), Image.BILINEAR), float)
+    tex /= 255
+    tex -= 0.5
+    tex *= 40
+    tex += np.array(GROUND[cfg.ground], float)
+    tex += rng.normal(0, 6, size=(TEXTURE_PX, TEXTURE_PX, 1))
+    img = Image.fromarray(np.clip(tex, 0, 255, out=tex).astype(np.uint8))
     draw = ImageDraw.Draw(img)
     span = TEXTURE_SPAN * cfg.extent_m
     m = span / TEXTURE_PX
@@ -156,8 +149,7 @@ def _ground_texture(scene: Scene, geo: _Geometry, rng: np.random.Generator,
         draw.polygon(px.ravel().tolist(), fill=ROAD)
     # shadows are view-independent ground marks: warped into every view with the ground
     shadow = tuple(int(c * 0.55) for c in GROUND[cfg.ground])
-    for start, n in geo.shadow_spans if shadows else []:
-        pts = geo.verts[start:start + n, :2]
+    for pts in geo.shadows if shadows else []:
         px = np.c_[(pts[:, 0] + span / 2) / m, (span / 2 - pts[:, 1]) / m]
         draw.polygon(px.ravel().tolist(), fill=shadow)
     return img
@@ -168,7 +160,8 @@ def _jitter(img: Image.Image, rng: np.random.Generator, noise: Image.Image, amp:
     gain = math.exp(rng.normal(0, 0.12)) * np.exp(rng.normal(0, 0.06, size=3))
     shift = rng.normal(0, 5, size=3)
     lut = np.clip(np.arange(256)[None, :] * gain[:, None] + shift[:, None], 0, 255)
-    img = img.point(lut.astype(np.uint8).ravel().tolist())
+    # the core call: Image.point() rounds the 768 entries in Python (~0.1 ms an image)
+    img = img._new(img.im.point(lut.astype(np.uint8).ravel().tolist(), None))
     w = img.size[0]
     ox, oy = (int(v) for v in rng.integers(0, noise.size[0] - w + 1, size=2))
     return ImageChops.add(img, noise.crop((ox, oy, ox + w, oy + w)), scale=1.0, offset=-amp)
@@ -225,20 +218,21 @@ def _poses(grid: ViewpointGrid) -> tuple:
     return tuple(grid.poses())
 
 
-def _group_polygons(g: _Group, uv: np.ndarray, face_vis: np.ndarray, top_vis: np.ndarray):
-    """Pixel polygons of one group's prisms in every view (M views, G objects, n sides).
+def _group_polygons(g: _Group, uvf: np.ndarray, n_verts: int, face_vis: np.ndarray,
+                    top_vis: np.ndarray, side_inks: np.ndarray):
+    """Pixel polygons of one group's prisms (G objects, n sides) in every view (M).
 
     The visible sides of a convex prism are one run of faces ``first..first+k-1``; its
     silhouette is the bottom of that run, then the top edge of the run back (camera below
     the roof) or the roof's far edges round to ``first`` (camera above it).
 
-    Returns ``run`` (M, G, n) face index in run order, ``in_run`` (M, G, n) its mask,
-    ``quads`` (M, G, n, 8) the side faces in run order, ``roofs`` (M, G, 2n), ``roof_vis``
-    (M, G), ``sil`` (M, G, 4n + 4) silhouettes padded with their last vertex and
-    ``sil_len`` (M, G) their coordinate count (0: no side faces the camera).
+    ``uvf`` (M * n_verts, 2): every vertex projected into every view, view-major.  Returns
+    ``in_run`` (M, G, n) (slot s holds the run's s-th face), the visible side faces in slot
+    order as ``quads`` (K1, 8) with ``inks`` (K1,), ``roof_vis`` (M, G) and the visible
+    ``roofs`` (K2, 2n), the silhouettes ``sil`` (M, G, 4n + 4), padded with their last
+    vertex, and ``sil_len`` (M, G) their coordinate counts (0: no side faces the camera).
     """
     n = g.n
-    b, u = uv[:, g.bottom], uv[:, g.top]                          # (M, G, n, 2)
     vis = face_vis[:, g.faces]
     above = top_vis[:, g.objects]
     k = vis.sum(-1)
@@ -246,8 +240,13 @@ def _group_polygons(g: _Group, uv: np.ndarray, face_vis: np.ndarray, top_vis: np
     steps = np.arange(n)
     run = (first[..., None] + steps) % n
     in_run = steps < k[..., None]
-    quads = np.stack([b, np.roll(b, -1, axis=2), np.roll(u, -1, axis=2), u], axis=3)
-    quads = np.take_along_axis(quads, run[..., None, None], axis=2).reshape(*run.shape, 8)
+    # vertex rows: bottom vertex j of an object in view v at base + j, its top one at + n
+    base = (np.arange(len(vis)) * n_verts)[:, None, None] + g.start[None, :, None]
+    here, ahead = (base + run)[in_run], (base + (run + 1) % n)[in_run]
+    quads = np.concatenate([uvf[here], uvf[ahead], uvf[ahead + n], uvf[here + n]], axis=1)
+    inks = side_inks[(g.faces[:, :1] + run)[in_run]]
+    roof_vis = above & (k > 0)
+    roofs = uvf[(base + n + steps)[roof_vis]].reshape(-1, 2 * n)
 
     p = np.arange(2 * n + 2)
     fk, kk, up_above = first[..., None], k[..., None], above[..., None]
@@ -256,25 +255,24 @@ def _group_polygons(g: _Group, uv: np.ndarray, face_vis: np.ndarray, top_vis: np
     q = np.clip(p - n_bottom, 0, n_upper - 1)
     upper = np.where(up_above, fk + kk + q, fk + kk - q) % n
     rows = np.where(p < n_bottom, (fk + p) % n, n + upper)
-    sil = np.take_along_axis(np.concatenate([b, u], axis=2), rows[..., None], axis=2)
+    sil = uvf[base + rows].reshape(*rows.shape[:2], -1)
     sil_len = np.where(k > 0, 2 * (n_bottom + n_upper)[..., 0], 0)
-    return (run, in_run, quads, u.reshape(*u.shape[:2], 2 * n), above & (k > 0),
-            sil.reshape(*sil.shape[:2], -1), sil_len)
+    return in_run, quads, inks, roof_vis, roofs, sil, sil_len
 
 
 @dataclass
 class _Polygons:
-    """Every polygon of every view as flat pixel coordinate lists.
+    """Every polygon of every view, as float32 pixel coordinate rows (x0, y0, x1, ...).
 
-    ``fills`` / ``inks``: side faces and roofs; ``fill_order``: indices into ``fills``,
-    far to near, all views one after the other, view v ending at ``fill_end[v]``.
-    ``outlines`` / ``outline_ids`` (object index + 1): the silhouettes for the id buffer in
-    the same order, view v ending at ``outline_end[v]``.  ``sil`` (M, O, C), ``sil_len``
-    (M, O) and ``sil_box`` (M, O, 4) xyxy float pixels: every object's silhouette."""
+    PIL's polygon fill reads a float32 buffer directly, so no Python float lists are made.
+    ``fills`` / ``inks``: side faces and roofs of all views, far to near, view v ending at
+    ``fill_end[v]``; ``outlines`` / ``outline_ids`` (object index + 1): the silhouettes for
+    the id buffer in the same order, view v ending at ``outline_end[v]``.  ``sil`` (M, O,
+    C), ``sil_len`` (M, O) coordinate counts and ``sil_box`` (M, O, 4) xyxy float pixels:
+    every object's silhouette in every view."""
 
     fills: list
     inks: list
-    fill_order: list
     fill_end: list
     outlines: list
     outline_ids: list
@@ -286,40 +284,43 @@ class _Polygons:
 
 def _polygons(geo: _Geometry, uv: np.ndarray, face_vis: np.ndarray, top_vis: np.ndarray,
               order: np.ndarray) -> _Polygons:
-    """All polygons of all views; ``order`` (M, O): object indices far to near per view."""
+    """All polygons of all views from the projected vertices ``uv`` (M, N, 2), the face and
+    roof visibility (M, F) / (M, O) and ``order`` (M, O): object indices far to near."""
     m, n_obj = order.shape
+    uvf = uv.reshape(-1, 2)
     width = max(g.n for g in geo.groups) + 1                      # n side slots + roof
     slots = np.full((m, n_obj, width), -1)
-    sil = np.zeros((m, n_obj, 4 * width))
+    sil = np.zeros((m, n_obj, 4 * width), np.float32)
     sil_len = np.zeros((m, n_obj), int)
     sil_box = np.zeros((m, n_obj, 4))
-    fills: list = []
+    rows: list = []
     inks: list = []
     for g in geo.groups:
-        run, in_run, quads, roofs, roof_vis, g_sil, g_len = _group_polygons(g, uv, face_vis, top_vis)
+        in_run, quads, q_inks, roof_vis, roofs, g_sil, g_len = _group_polygons(
+            g, uvf, uv.shape[1], face_vis, top_vis, geo.side_inks)
         local = np.full((m, len(g.objects), g.n + 1), -1)
-        n_sides = int(in_run.sum())
-        local[..., :g.n][in_run] = len(fills) + np.arange(n_sides)
-        local[..., g.n][roof_vis] = len(fills) + n_sides + np.arange(int(roof_vis.sum()))
+        local[..., :g.n][in_run] = len(rows) + np.arange(len(quads))
+        local[..., g.n][roof_vis] = len(rows) + len(quads) + np.arange(len(roofs))
         slots[:, g.objects, :g.n + 1] = local
-        fills += quads[in_run].tolist() + roofs[roof_vis].tolist()
-        side_inks = np.broadcast_to(geo.side_inks[g.faces], run.shape)
-        inks += np.take_along_axis(side_inks, run, axis=-1)[in_run].tolist()
-        inks += np.broadcast_to(geo.top_inks[g.objects], roof_vis.shape)[roof_vis].tolist()
+        rows += list(quads.astype(np.float32)) + list(roofs.astype(np.float32))
+        inks += [q_inks, np.broadcast_to(geo.top_inks[g.objects], roof_vis.shape)[roof_vis]]
         sil[:, g.objects, :g_sil.shape[-1]] = g_sil
         sil_len[:, g.objects] = g_len
         xs, ys = g_sil[..., 0::2], g_sil[..., 1::2]
         sil_box[:, g.objects] = np.stack([xs.min(-1), ys.min(-1), xs.max(-1), ys.max(-1)], -1)
 
-    drawn = np.take_along_axis(slots, order[..., None], axis=1).reshape(m, -1)
+    drawn_rows = (np.arange(m)[:, None] * n_obj + order).ravel()   # (view, object), far to near
+    drawn = slots.reshape(m * n_obj, width)[drawn_rows].reshape(m, -1)
     keep = drawn >= 0
-    o_len = np.take_along_axis(sil_len, order, axis=1)
-    o_sil = np.take_along_axis(sil, order[..., None], axis=1)[o_len > 0]
-    lengths = o_len[o_len > 0].tolist()
+    seq = drawn[keep]
+    o_len = sil_len.ravel()[drawn_rows].reshape(m, n_obj)
+    shown = o_len > 0
+    o_sil = sil.reshape(m * n_obj, -1)[drawn_rows[shown.ravel()]]
     return _Polygons(
-        fills, inks, drawn[keep].tolist(), np.cumsum(keep.sum(1)).tolist(),
-        [c[:k] for c, k in zip(o_sil.tolist(), lengths, strict=True)],
-        (order + 1)[o_len > 0].tolist(), np.cumsum((o_len > 0).sum(1)).tolist(),
+        [rows[i] for i in seq.tolist()], np.concatenate(inks)[seq].tolist(),
+        np.cumsum(keep.sum(1)).tolist(),
+        [c[:k] for c, k in zip(o_sil, o_len[shown].tolist(), strict=True)],
+        (order + 1)[shown].tolist(), np.cumsum(shown.sum(1)).tolist(),
         sil, sil_len, sil_box)
 
 
@@ -337,7 +338,7 @@ def _alone_pixels(sil: np.ndarray, sil_len: np.ndarray, box: np.ndarray) -> np.n
     shift[:, 1::2] = y0[:, None]
     canvas = Image.new("L", (int(w.sum()), int(h.max())), 0)
     draw = ImageDraw.Draw(canvas).draw
-    for poly, k in zip((sil - shift).tolist(), sil_len.tolist(), strict=True):
+    for poly, k in zip(sil - shift.astype(np.float32), sil_len.tolist(), strict=True):
         draw.draw_polygon(poly[:k], 1, 1)
     return np.add.reduceat(np.asarray(canvas).sum(axis=0), start)
 
@@ -350,24 +351,27 @@ def _target_pixels(ids: np.ndarray, targets: list[int]):
     ``points`` (K, 2) the pixel nearest the pixels' mean (first in row-major order on
     ties), as pixel centres.
     """
-    m, n_t = ids.shape[0], len(targets)
+    m, side, n_t = ids.shape[0], ids.shape[1], len(targets)
     lut = np.zeros(256, np.uint8)
     lut[np.asarray(targets) + 1] = np.arange(1, n_t + 1)
-    slot = lut[ids]
-    v, y, x = np.nonzero(slot)
-    group = v * n_t + slot[v, y, x] - 1
+    slot = lut[ids].ravel()
+    flat = np.flatnonzero(slot)
+    view, pix = np.divmod(flat, side * side)
+    group = (view * n_t + slot[flat] - 1).astype(np.int16)
     counts = np.bincount(group, minlength=m * n_t)
     order = np.argsort(group, kind="stable")                       # keeps row-major order
-    group, x, y = group[order], x[order], y[order]
+    group, pix = group[order], pix[order]
+    y, x = np.divmod(pix, side)
     start = np.flatnonzero(np.diff(group, prepend=-1))
     size = counts[group[start]]
     boxes = np.stack([np.minimum.reduceat(x, start), np.minimum.reduceat(y, start),
                       np.maximum.reduceat(x, start) + 1, np.maximum.reduceat(y, start) + 1], 1)
-    mx = np.repeat(np.add.reduceat(x, start) / size, size)
-    my = np.repeat(np.add.reduceat(y, start) / size, size)
-    nearest = np.lexsort(((x - mx) ** 2 + (y - my) ** 2, group))[start]
+    dist = ((x - np.repeat(np.add.reduceat(x, start) / size, size)) ** 2
+            + (y - np.repeat(np.add.reduceat(y, start) / size, size)) ** 2)
+    hits = np.flatnonzero(dist == np.repeat(np.minimum.reduceat(dist, start), size))
+    nearest = hits[np.flatnonzero(np.diff(group[hits], prepend=-1))]
     points = np.stack([x[nearest], y[nearest]], 1) + 0.5
-    pairs = np.stack(np.divmod(group[start], n_t), 1)
+    pairs = np.stack(np.divmod(group[start].astype(int), n_t), 1)
     return counts.reshape(m, n_t), pairs, boxes.astype(float), points
 
 
@@ -389,8 +393,7 @@ def render_scene(scene: Scene, uav_px: int = 128, sat_px: int = 128,
     poses = _poses(grid)
     pos = np.stack([p.position for p in poses])                 # (M, 3)
     rot = np.stack([p.rotation for p in poses])                 # (M, 3, 3)
-    verts = geo.verts[:geo.object_verts]
-    cam = np.einsum("mij,mnj->mni", rot, verts[None] - pos[:, None])   # (M, N, 3)
+    cam = np.einsum("mij,mnj->mni", rot, geo.verts[None] - pos[:, None])   # (M, N, 3)   # (M, N, 3)
     f = (uav_px / 2) / math.tan(math.radians(grid.fov_deg) / 2)
     uv = cam[..., :2] / np.maximum(cam[..., 2:], 1e-6) * f + uav_px / 2
     # side face visible when the camera is on its outer side; top when the camera is above
@@ -405,7 +408,6 @@ def render_scene(scene: Scene, uav_px: int = 128, sat_px: int = 128,
     ids = np.empty((n_views, uav_px, uav_px), np.uint8)
     views = []
     fill_at = outline_at = 0
-    fills, inks, outlines, outline_ids = polys.fills, polys.inks, polys.outlines, polys.outline_ids
     for v in range(n_views):
         coeffs, zrow = _ground_homography(poses[v], uav_px, scene.config.extent_m)
         img = texture.transform((uav_px, uav_px), Image.PERSPECTIVE, coeffs.tolist(),
@@ -414,12 +416,15 @@ def render_scene(scene: Scene, uav_px: int = 128, sat_px: int = 128,
         sky = _sky_polygon(zrow, uav_px)
         if len(sky) >= 6:
             draw.draw_polygon(sky, sky_ink, 1)
-        for i in polys.fill_order[fill_at:polys.fill_end[v]]:
-            draw.draw_polygon(fills[i], inks[i], 1)
+        end = polys.fill_end[v]
+        for xy, ink in zip(polys.fills[fill_at:end], polys.inks[fill_at:end], strict=True):
+            draw.draw_polygon(xy, ink, 1)
         id_img = Image.new("L", (uav_px, uav_px), 0)
         idraw = ImageDraw.Draw(id_img).draw
-        for j in range(outline_at, polys.outline_end[v]):
-            idraw.draw_polygon(outlines[j], outline_ids[j], 1)
+        end = polys.outline_end[v]
+        for xy, oid in zip(polys.outlines[outline_at:end], polys.outline_ids[outline_at:end],
+                           strict=True):
+            idraw.draw_polygon(xy, oid, 1)
         fill_at, outline_at = polys.fill_end[v], polys.outline_end[v]
         ids[v] = np.asarray(id_img)
         views.append(_jitter(img, rng, noise, amp))
