@@ -247,14 +247,18 @@ class EpisodeBatch:
     def _lookahead(self, rows: torch.Tensor, candidates: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
         result = torch.full(candidates.shape, float("nan"), dtype=torch.float64, device=candidates.device)
         pairs = valid.nonzero()
+        scene = self.scene_idx[rows[pairs[:, 0]]]
         with torch.no_grad():
-            for lo in range(0, len(pairs), self.lookahead_chunk):
-                p = pairs[lo : lo + self.lookahead_chunk]
-                r = rows[p[:, 0]]
-                v = candidates[p[:, 0], p[:, 1]]
-                q = self.loc.update_query(self.Q[r], self.pad[r], self._view_tokens(r, v))
-                xyxy, _ = self._boxes_px(self.loc.decode(q, self.pad[r], self.sat[self.scene_idx[r]]))
-                result[p[:, 0], p[:, 1]] = bx.iou(xyxy, self.gt[r])
+            # one scene per decode: its satellite tokens go in once (batch 1), half the cost
+            for s in scene.unique().tolist():
+                in_scene = pairs[scene == s]
+                for lo in range(0, len(in_scene), self.lookahead_chunk):
+                    p = in_scene[lo : lo + self.lookahead_chunk]
+                    r = rows[p[:, 0]]
+                    v = candidates[p[:, 0], p[:, 1]]
+                    q = self.loc.update_query(self.Q[r], self.pad[r], self._view_tokens(r, v))
+                    xyxy, _ = self._boxes_px(self.loc.decode(q, self.pad[r], self.sat[s : s + 1]))
+                    result[p[:, 0], p[:, 1]] = bx.iou(xyxy, self.gt[r])
         return result
 
     # --- the step API ----------------------------------------------------------------------

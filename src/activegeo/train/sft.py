@@ -26,9 +26,9 @@ import torch.distributed as dist
 from tqdm import tqdm
 
 from activegeo.data.dataset import Episode, GeoDataset
+from activegeo.eval.run import evaluate
 from activegeo.models.feature_cache import FeatureCache
 from activegeo.policy.policy import ActionPolicy, PolicyConfig, sft_loss
-from activegeo.rollout.engine import run_episodes
 from activegeo.rollout.policies import LearnedPolicy
 from activegeo.train.common import (
     CONFIG_FILE,
@@ -47,7 +47,6 @@ from activegeo.train.common import (
 )
 from activegeo.train.localizer import load_trained_localizer
 from activegeo.train.oracle import (
-    episode_set,
     load_trajectories,
     localizer_identity,
     select_episodes,
@@ -124,27 +123,24 @@ def average_gradients(params: list[torch.nn.Parameter], ctx: DistContext) -> Non
 
 def closed_loop(loc, tok, ds: GeoDataset, episodes: list[Episode], policy: ActionPolicy, prompt: str,
                 cache: FeatureCache, ctx: DistContext, batch_size: int = 256) -> dict:
-    """Greedy ``policy`` through the engine on ``episodes`` -> ``{episodes, miou, acc25, acc50,
-    avg_views}``; under torchrun each rank runs every world_size-th episode and the sums are
-    all-reduced."""
+    """Greedy ``policy`` through :func:`activegeo.eval.run.evaluate` on ``episodes`` ->
+    ``{episodes, miou, acc25, acc50, avg_views}``; under torchrun each rank runs every
+    world_size-th episode and the sums are all-reduced."""
     mine = episodes[ctx.rank::ctx.world_size]
-    sums = torch.zeros(5, dtype=torch.float64)
+    keys = ("miou", "acc25", "acc50", "avg_views")
+    sums = torch.zeros(len(keys) + 1, dtype=torch.float64)
     if mine:
-        eset = episode_set(ds, tok, mine, prompt, seed=0)
         was_training = policy.training
         policy.eval()
-        records = run_episodes(loc, cache, eset.specs, eset.prompt, LearnedPolicy(policy, greedy=True),
-                               eset.sat_px, batch_size=batch_size)
+        metrics, _ = evaluate(loc, tok, ds, LearnedPolicy(policy, greedy=True), prompt, cache, batch_size,
+                              episodes=mine)
         policy.train(was_training)
-        u = torch.tensor([r.final_iou for r in records], dtype=torch.float64)
-        views = torch.tensor([r.num_views for r in records], dtype=torch.float64)
-        sums = torch.stack([u.sum(), (u >= 0.25).sum(), (u >= 0.5).sum(), views.sum(),
-                            torch.tensor(float(len(records)))]).double()
+        n = metrics["episodes"]
+        sums = torch.tensor([metrics[k] * n for k in keys] + [n], dtype=torch.float64)
     if ctx.distributed:
         dist.all_reduce(sums)
-    n = float(sums[4])
-    return {"episodes": int(n), "miou": float(sums[0] / n), "acc25": float(sums[1] / n),
-            "acc50": float(sums[2] / n), "avg_views": float(sums[3] / n)}
+    n = float(sums[-1])
+    return {"episodes": int(n), **{k: float(v / n) for k, v in zip(keys, sums[:-1].tolist(), strict=True)}}
 
 
 def best_entry(history: list[dict]) -> dict:
