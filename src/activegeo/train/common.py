@@ -11,6 +11,7 @@ import dataclasses
 import json
 import math
 import os
+import pickle
 import random
 import shutil
 from dataclasses import dataclass
@@ -139,8 +140,12 @@ def load_training_state(ckpt_dir: Path, optimizer, scheduler) -> tuple[int, dict
             scheduler.load_state_dict(payload["scheduler"])
     except FileNotFoundError:
         raise UserError("no training state to resume from", path) from None
+    except pickle.UnpicklingError:  # weights_only=True met something that is not plain tensors
+        raise UserError("training state holds objects other than tensors; refused to unpickle it "
+                        "(torch.load weights_only=True)", path) from None
     except Exception as exc:  # truncated or foreign file: one line, not a traceback
-        raise UserError(f"cannot read training state ({type(exc).__name__}: {exc})", path) from None
+        first = (str(exc).strip().splitlines() or [""])[0]
+        raise UserError(f"cannot read training state ({type(exc).__name__}: {first})", path) from None
     set_rng_state(payload["rng"])
     return int(payload["step"]), payload["extra"]
 
