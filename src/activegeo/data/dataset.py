@@ -175,6 +175,8 @@ def image_size(path: Path) -> tuple[int, int]:
     try:
         with Image.open(path) as im:
             return im.size
+    except Image.DecompressionBombError as exc:  # a header claiming billions of pixels
+        raise UserError(f"image refused ({exc})", path) from None
     except (OSError, UnidentifiedImageError, SyntaxError, ValueError):
         raise UserError("corrupt or unreadable image", path) from None
 
@@ -185,17 +187,18 @@ def decode_image(path: Path, expected_wh: tuple[int, int] | None = None) -> np.n
         raise UserError("image file is missing", path)
     try:
         with Image.open(path) as im:
+            # the header's size, before decoding: a wrong (or absurd) size never gets decoded
+            if expected_wh is not None and tuple(im.size) != tuple(expected_wh):
+                raise UserError(f"image is {im.size[0]}x{im.size[1]} px, expected "
+                                f"{expected_wh[0]}x{expected_wh[1]}", path)
             im.load()  # raises on truncated data (PIL decodes lazily)
             arr = np.array(im.convert("RGB"), dtype=np.uint8)  # writable copy
     except UnidentifiedImageError:
         raise UserError("corrupt or truncated image (unknown format)", path) from None
+    except Image.DecompressionBombError as exc:
+        raise UserError(f"image refused ({exc})", path) from None
     except (OSError, SyntaxError, ValueError) as exc:
         raise UserError(f"corrupt or truncated image ({exc})", path) from None
-    if expected_wh is not None and (arr.shape[1], arr.shape[0]) != tuple(expected_wh):
-        raise UserError(
-            f"image is {arr.shape[1]}x{arr.shape[0]} px, expected {expected_wh[0]}x{expected_wh[1]}",
-            path,
-        )
     return arr
 
 
