@@ -72,7 +72,10 @@ def make_prompt_batch(
 
     ``use`` is one prompt spec for all items (a string like ``"P+B"`` or a set), or a list /
     tuple with one spec per item (a random subset per trajectory).  A part is used when it is in the spec and the item has it; an
-    item left with no part raises UserError.
+    item left with no part raises UserError, and so does a used point or box whose normalized
+    coordinates are not finite in float32 (NaN, inf, or beyond ~3e38).  Finite coordinates
+    outside the view are accepted as given (checking the view is the caller's job, e.g.
+    the reader's and the Agent's); unknown words map to ``<unk>``.
     """
     n = len(items)
     if isinstance(use, str | set | frozenset):
@@ -96,6 +99,11 @@ def make_prompt_batch(
             box[i] = torch.tensor([b[0] / w, b[1] / h, b[2] / w, b[3] / h], dtype=torch.float32)
             has_box[i] = True
         texts.append(t if ("L" in spec and t) else "")
+    bad = (has_point & ~torch.isfinite(point).all(1)) | (has_box & ~torch.isfinite(box).all(1))
+    if bad.any():
+        i = int(bad.nonzero()[0])
+        raise UserError(f"prompt item {i}: point and box must be finite numbers, got point "
+                        f"{_field(items[i], 'point')!r:.60}, box {_field(items[i], 'box')!r:.80}")
     ids, pad = tokenizer.encode_batch(texts, max_text_len)
     has_text = ~pad.all(dim=1) if ids.shape[1] else torch.zeros(n, dtype=torch.bool)
     empty = ~(has_point | has_box | has_text)
