@@ -155,13 +155,18 @@ def _ground_texture(scene: Scene, geo: _Geometry, rng: np.random.Generator,
     return img
 
 
+def _lut(img: Image.Image, table: list[int]) -> Image.Image:
+    """``img.point(table)`` for an 8-bit table: the core call, as Image.point() rounds
+    every entry in Python first (~0.1 ms for an RGB table)."""
+    return img._new(img.im.point(table, None))
+
+
 def _jitter(img: Image.Image, rng: np.random.Generator, noise: Image.Image, amp: int):
     """Per-image exposure, colour gain / offset (one LUT) and additive noise."""
     gain = math.exp(rng.normal(0, 0.12)) * np.exp(rng.normal(0, 0.06, size=3))
     shift = rng.normal(0, 5, size=3)
     lut = np.clip(np.arange(256)[None, :] * gain[:, None] + shift[:, None], 0, 255)
-    # the core call: Image.point() rounds the 768 entries in Python (~0.1 ms an image)
-    img = img._new(img.im.point(lut.astype(np.uint8).ravel().tolist(), None))
+    img = _lut(img, lut.astype(np.uint8).ravel().tolist())
     w = img.size[0]
     ox, oy = (int(v) for v in rng.integers(0, noise.size[0] - w + 1, size=2))
     return ImageChops.add(img, noise.crop((ox, oy, ox + w, oy + w)), scale=1.0, offset=-amp)
@@ -343,22 +348,27 @@ def _alone_pixels(sil: np.ndarray, sil_len: np.ndarray, box: np.ndarray) -> np.n
     return np.add.reduceat(np.asarray(canvas).sum(axis=0), start)
 
 
-def _target_pixels(ids: np.ndarray, targets: list[int]):
-    """Visible pixels of each target in stacked id buffers ``ids`` (M, U, U).
+def _target_pixels(slots: np.ndarray, n_targets: int):
+    """Visible pixels of each target in stacked target-slot buffers ``slots`` (M, U, U)
+    uint8 (0 none, k + 1 target k).
 
     Returns ``counts`` (M, T), and for the (view, target) pairs with pixels, in
     view-major order: ``pairs`` (K, 2), ``boxes`` (K, 4) xyxy pixels (exclusive max) and
     ``points`` (K, 2) the pixel nearest the pixels' mean (first in row-major order on
     ties), as pixel centres.
     """
-    m, side, n_t = ids.shape[0], ids.shape[1], len(targets)
-    lut = np.zeros(256, np.uint8)
-    lut[np.asarray(targets) + 1] = np.arange(1, n_t + 1)
-    slot = lut[ids].ravel()
-    flat = np.flatnonzero(slot)
+    m, side = slots.shape[:2]
+    # targets cover a few per cent of the pixels: find non-zero 8-pixel words first
+    flat = np.ascontiguousarray(slots).reshape(-1)
+    if flat.size % 8:
+        flat = np.concatenate([flat, np.zeros(8 - flat.size % 8, np.uint8)])
+    words = np.flatnonzero(flat.view(np.uint64))
+    octets = flat.reshape(-1, 8)[words]
+    hit = np.flatnonzero(octets)
+    flat = words[hit >> 3] * 8 + (hit & 7)
     view, pix = np.divmod(flat, side * side)
-    group = (view * n_t + slot[flat] - 1).astype(np.int16)
-    counts = np.bincount(group, minlength=m * n_t)
+    group = (view * n_targets + octets.reshape(-1)[hit] - 1).astype(np.int16)
+    counts = np.bincount(group, minlength=m * n_targets)
     order = np.argsort(group, kind="stable")                       # keeps row-major order
     group, pix = group[order], pix[order]
     y, x = np.divmod(pix, side)
@@ -371,8 +381,8 @@ def _target_pixels(ids: np.ndarray, targets: list[int]):
     hits = np.flatnonzero(dist == np.repeat(np.minimum.reduceat(dist, start), size))
     nearest = hits[np.flatnonzero(np.diff(group[hits], prepend=-1))]
     points = np.stack([x[nearest], y[nearest]], 1) + 0.5
-    pairs = np.stack(np.divmod(group[start].astype(int), n_t), 1)
-    return counts.reshape(m, n_t), pairs, boxes.astype(float), points
+    pairs = np.stack(np.divmod(group[start].astype(int), n_targets), 1)
+    return counts.reshape(m, n_targets), pairs, boxes.astype(float), points
 
 
 def render_scene(scene: Scene, uav_px: int = 128, sat_px: int = 128,
@@ -405,7 +415,12 @@ def render_scene(scene: Scene, uav_px: int = 128, sat_px: int = 128,
     polys = _polygons(geo, uv, face_vis, top_vis, order)
 
     n_views = grid.num_views
+    targets = scene.targets
+    target_lut = [0] * 256
+    for k, t in enumerate(targets):
+        target_lut[t + 1] = k + 1
     ids = np.empty((n_views, uav_px, uav_px), np.uint8)
+    slots = np.empty_like(ids)
     views = []
     fill_at = outline_at = 0
     for v in range(n_views):
@@ -427,10 +442,10 @@ def render_scene(scene: Scene, uav_px: int = 128, sat_px: int = 128,
             idraw.draw_polygon(xy, oid, 1)
         fill_at, outline_at = polys.fill_end[v], polys.outline_end[v]
         ids[v] = np.asarray(id_img)
+        slots[v] = np.asarray(_lut(id_img, target_lut))
         views.append(_jitter(img, rng, noise, amp))
 
-    targets = scene.targets
-    counts, pairs, pix_boxes, pix_points = _target_pixels(ids, targets)
+    counts, pairs, pix_boxes, pix_points = _target_pixels(slots, len(targets))
     obj = np.asarray(targets)[pairs[:, 1]]
     alone = _alone_pixels(polys.sil[pairs[:, 0], obj], polys.sil_len[pairs[:, 0], obj],
                           polys.sil_box[pairs[:, 0], obj])
