@@ -27,6 +27,8 @@ import torch
 from safetensors.torch import load_file
 
 import activegeo
+from activegeo.train.common import latest_checkpoint
+from activegeo.utils.errors import UserError
 
 pytestmark = pytest.mark.faults
 
@@ -182,3 +184,46 @@ def test_grpo_training_survives_kills(zygote, tiny_dataset, rel_localizer, rel_s
     assert assert_same_weights(res["ref"], tmp_path / "grpo") == 2
     assert (json.loads((tmp_path / "grpo" / "metrics.json").read_text())
             == json.loads((res["ref"] / "metrics.json").read_text()))
+
+
+def _poison_after(real, calls: int, value: float):
+    """``real`` whose loss (first return value) becomes ``value`` from call ``calls + 1`` on."""
+    def wrapped(*args, **kwargs):
+        wrapped.n += 1
+        loss, *rest = real(*args, **kwargs)
+        return (loss + value if wrapped.n > calls else loss, *rest)
+    wrapped.n = 0
+    return wrapped
+
+
+@pytest.mark.parametrize("value", [float("nan"), float("inf")])
+def test_non_finite_sft_loss_stops_and_keeps_the_last_good_checkpoint(tiny_dataset, rel_localizer, rel_oracle,
+                                                                       tmp_path, monkeypatch, no_partial_files, value):
+    from activegeo.train import sft as sft_mod
+
+    per_epoch = -(-json.loads((rel_oracle / "trajectories.json").read_text())["decisions"] // 32)
+    monkeypatch.setattr(sft_mod, "sft_loss", _poison_after(sft_mod.sft_loss, per_epoch, value))
+    run = tmp_path / "sft"
+    cfg = sft_mod.SFTConfig(oracle=str(rel_oracle), localizer=str(rel_localizer), data=str(tiny_dataset),
+                            out=str(run), **sft_mod.schedule("tiny"))
+    with pytest.raises(UserError, match=rf"sft: loss became {value} at step {per_epoch}; training stopped"):
+        sft_mod.train_sft(cfg, progress=False)
+    assert latest_checkpoint(run)[1] == {"step": 1, "dir": "ckpt-0000001", "done": False}
+    no_partial_files(run)  # and the kept checkpoint + best/ load
+
+
+@pytest.mark.parametrize("value", [float("nan"), float("-inf")])
+def test_non_finite_grpo_loss_stops_and_keeps_the_last_good_checkpoint(tiny_dataset, rel_localizer, rel_sft,
+                                                                        tmp_path, monkeypatch, no_partial_files,
+                                                                        value):
+    from activegeo.train import grpo as grpo_mod
+
+    monkeypatch.setattr(grpo_mod, "grpo_loss", _poison_after(grpo_mod.grpo_loss, 4, value))  # 4 passes = iteration 0
+    run = tmp_path / "grpo"
+    cfg = grpo_mod.GRPOConfig(sft=str(rel_sft), localizer=str(rel_localizer), data=str(tiny_dataset), out=str(run),
+                              **{**grpo_mod.schedule("tiny"), "max_episodes": 6, "val_every": 1,
+                                 "val_max_episodes": 4, "update_passes": 4})
+    with pytest.raises(UserError, match=rf"grpo: loss became {value} at step 4; training stopped"):
+        grpo_mod.train_grpo(cfg, progress=False)
+    assert latest_checkpoint(run)[1] == {"step": 1, "dir": "ckpt-0000001", "done": False}
+    no_partial_files(run)
