@@ -175,7 +175,7 @@ def demo_evaluations(ws: Workspace) -> list[dict]:
         rows.append(ws.evaluate(f"{tag}-random", "multiview", "fixed-k", split, prompt, k="random",
                                 label="random 1-4 views"))
         rows.append(ws.evaluate(f"{tag}-sft", "multiview", "sft", split, prompt, label="SFT"))
-        rows.append(ws.evaluate(f"{tag}-grpo", "multiview", f"grpo-lam{DEMO_LAMBDA}", split, prompt,
+        rows.append(ws.evaluate(f"{tag}-grpo-lam{DEMO_LAMBDA}", "multiview", f"grpo-lam{DEMO_LAMBDA}", split, prompt,
                                 label=f"SFT+GRPO (λ={DEMO_LAMBDA})", extra={"lam": DEMO_LAMBDA}))
         rows.append(ws.evaluate(f"{tag}-oracle", "multiview", "oracle", split, prompt,
                                 label="greedy oracle (uses GT)"))

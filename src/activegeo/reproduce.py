@@ -184,10 +184,11 @@ class Tables:
         return self._method_table(rows, PAPER["2b"], ["passive", "SFT", "SFT+GRPO"])
 
     def _method_table(self, rows, paper, keys):
+        """Rows (reused evaluations may carry another table's label) named by this table's keys."""
         lines = ["| method | ours mIoU / Acc@.25 / Acc@.50 (views) | paper |", "|---|---|---|"]
         for r, k in zip(rows, keys, strict=True):
-            lines.append(f"| {r.get('label', k)} | {_m(r)} | {_p(paper[k])} |")
-        return "\n".join(lines) + "\n\nTest split, P+B+L.", rows
+            lines.append(f"| {k} | {_m(r)} | {_p(paper[k])} |")
+        return "\n".join(lines) + "\n\nTest split, P+B+L.", [{**r, "label": k} for r, k in zip(rows, keys, strict=True)]
 
     def t3b(self):
         self.core()

@@ -74,6 +74,10 @@ class _LineError(Exception):
     """A problem in one value of a line; turned into a UserError naming file and line."""
 
 
+NORMALIZED_TOL = 1e-4
+"""Slack for normalized boxes read from disk: writers round them (SynthGeo to 5 decimals)."""
+
+
 def _is_int(x) -> bool:
     return isinstance(x, int) and not isinstance(x, bool)
 
@@ -504,7 +508,9 @@ class GeoDataset:
         bad_vis = ~np.isfinite(vis) | (vis < 0) | (vis > 1)
         flag(bad_vis.any(1), lambda i: f"visibility of view {int(np.argmax(bad_vis[i])) + 1} outside 0..1")
         box_ok = (np.isfinite(views).all(-1) & (views[..., 2] >= 0) & (views[..., 3] >= 0)
-                  & is_inside(cxcywh_to_xyxy(views), 1.0, 1.0))
+                  # 1e-4: boxes are stored rounded (5 decimals), so a box touching the border
+                  # may overshoot it by a rounding step
+                  & is_inside(cxcywh_to_xyxy(views), 1.0, 1.0, tol=NORMALIZED_TOL))
         bad_box = view_ok & ~box_ok
         flag(bad_box.any(1), lambda i: (f"box of view {int(np.argmax(bad_box[i])) + 1} "
                                         f"{views[i, np.argmax(bad_box[i])].tolist()} is not a normalized "

@@ -1,0 +1,53 @@
+"""`activegeo demo --preset tiny` end to end, its rerun, and one reproduced table."""
+
+import json
+
+import pytest
+
+from activegeo.cli.main import main
+from activegeo.pipeline import format_table
+
+EVALS = ["test-PBL-passive", "test-PBL-fixed2", "test-PBL-random", "test-PBL-sft", "test-PBL-grpo-lam0.01",
+         "test-PBL-oracle", "zeroshot-PB-passive", "zeroshot-PB-grpo-lam0.01"]
+
+
+@pytest.fixture(scope="module")
+def demo_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo") / "tiny"
+    assert main(["demo", "--preset", "tiny", "--out", str(out), "--workers", "1", "--no-progress"]) == 0
+    return out
+
+
+def test_demo_writes_every_stage_metrics_and_report(demo_dir):
+    for run in ("base", "multiview", "sft", "grpo-lam0.01"):
+        assert json.loads((demo_dir / "runs" / run / "latest.json").read_text())["done"]
+    for name in EVALS:
+        m = json.loads((demo_dir / "eval" / name / "metrics.json").read_text())
+        for key in ("split", "prompt", "policy", "episodes", "miou", "acc25", "acc50", "avg_views"):
+            assert key in m, (name, key)
+        assert 0.0 <= m["miou"] <= 1.0 and 1.0 <= m["avg_views"] <= 7.0
+        lines = (demo_dir / "eval" / name / "episodes.jsonl").read_text().splitlines()
+        assert len(lines) == m["episodes"]
+        assert m["miou"] == pytest.approx(sum(json.loads(x)["final_iou"] for x in lines) / len(lines))
+    passive = json.loads((demo_dir / "eval" / "test-PBL-passive" / "metrics.json").read_text())
+    assert passive["avg_views"] == 1.0 and passive["split"] == "test" and passive["prompt"] == "P+B+L"
+    summary = json.loads((demo_dir / "summary.json").read_text())
+    assert len(summary["rows"]) == 12
+    assert (demo_dir / "report" / "index.html").is_file()
+    assert (demo_dir / "table.md").read_text().strip() == format_table(summary["rows"])
+
+
+def test_demo_rerun_skips_every_stage(demo_dir, capsys):
+    assert main(["demo", "--preset", "tiny", "--out", str(demo_dir), "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    stage_lines = [line for line in out.splitlines() if line.startswith("[")]
+    assert all("already done" in line for line in stage_lines if "report" not in line)
+
+
+def test_reproduce_a_table_reuses_the_demo_runs(demo_dir, capsys):
+    assert main(["reproduce", "--table", "2b", "--preset", "tiny", "--out", str(demo_dir), "--no-progress"]) == 0
+    text = (demo_dir / "tables" / "2b.md").read_text()
+    assert "| passive |" in text and "0.390 / 0.639 / 0.436 (1.000)" in text  # the paper's row
+    rows = json.loads((demo_dir / "tables" / "2b.json").read_text())["rows"]
+    assert [r["label"] for r in rows] == ["passive", "SFT", "SFT+GRPO"]
+    assert ": running" not in capsys.readouterr().out  # every run and evaluation was reused
