@@ -1,6 +1,7 @@
 import io
 
 import numpy as np
+from PIL import Image, ImageDraw
 
 from activegeo.geometry.boxes import cxcywh_to_xyxy
 from activegeo.geometry.viewpoints import SatelliteFrame, ViewpointGrid
@@ -59,3 +60,37 @@ def test_render_is_deterministic_and_jittered():
     assert a.targets == b.targets
     assert np.asarray(a.views[0]).shape == (48, 48, 3)
     assert not np.array_equal(np.asarray(a.views[0]), np.asarray(a.views[1]))
+
+
+def test_annotations_match_a_direct_count_on_the_id_buffers():
+    """Boxes, points and visibility against a per-target recount (odd size: no 8-px words)."""
+    scene = generate_scene(11)
+    r = render_scene(scene, uav_px=33, sat_px=33)
+    seen_somewhere = 0
+    for k, t in enumerate(scene.targets):
+        ann = r.targets[k]
+        for v, ids in enumerate(r.id_buffers):
+            ys, xs = np.nonzero(ids == t + 1)
+            if len(xs) == 0:
+                assert ann["views"][v] is None and ann["points"][v] is None
+                assert ann["visibility"][v] == 0
+                continue
+            seen_somewhere += 1
+            box = np.array([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1]) / 33
+            np.testing.assert_allclose(cxcywh_to_xyxy(np.asarray(ann["views"][v])), box, atol=1e-4)
+            d = (xs - xs.mean()) ** 2 + (ys - ys.mean()) ** 2
+            j = int(np.argmin(d))
+            assert ann["points"][v] == [xs[j] + 0.5, ys[j] + 0.5]
+            assert 0 < ann["visibility"][v] <= 1
+    assert seen_somewhere > GRID.num_views
+
+
+def test_pil_fills_polygons_from_float32_buffers():
+    """The renderer hands PIL float32 rows, not lists: a Pillow that stopped reading them
+    as coordinates would draw nothing or garbage."""
+    xy = np.array([3.2, 4.7, 20.5, 6.1, 14.9, 18.3], np.float32)
+    a, b = Image.new("L", (24, 24)), Image.new("L", (24, 24))
+    ImageDraw.Draw(a).polygon(xy.tolist(), fill=1)
+    ImageDraw.Draw(b).draw.draw_polygon(xy, 1, 1)
+    assert np.asarray(a).sum() > 50
+    assert np.array_equal(np.asarray(a), np.asarray(b))

@@ -269,7 +269,9 @@ def _group_polygons(g: _Group, uvf: np.ndarray, n_verts: int, face_vis: np.ndarr
 class _Polygons:
     """Every polygon of every view, as float32 pixel coordinate rows (x0, y0, x1, ...).
 
-    PIL's polygon fill reads a float32 buffer directly, so no Python float lists are made.
+    PIL's polygon fill reads a float32 buffer directly, so no Python float lists are made
+    (float64 lists cost ~12 ms a scene; float32 moves a vertex by < 1e-5 px, which
+    changes a pixel in about one view in a thousand).
     ``fills`` / ``inks``: side faces and roofs of all views, far to near, view v ending at
     ``fill_end[v]``; ``outlines`` / ``outline_ids`` (object index + 1): the silhouettes for
     the id buffer in the same order, view v ending at ``outline_end[v]``.  ``sil`` (M, O,
@@ -295,7 +297,7 @@ def _polygons(geo: _Geometry, uv: np.ndarray, face_vis: np.ndarray, top_vis: np.
     uvf = uv.reshape(-1, 2)
     width = max(g.n for g in geo.groups) + 1                      # n side slots + roof
     slots = np.full((m, n_obj, width), -1)
-    sil = np.zeros((m, n_obj, 4 * width), np.float32)
+    sil = np.zeros((m, n_obj, 4 * width))
     sil_len = np.zeros((m, n_obj), int)
     sil_box = np.zeros((m, n_obj, 4))
     rows: list = []
@@ -320,7 +322,7 @@ def _polygons(geo: _Geometry, uv: np.ndarray, face_vis: np.ndarray, top_vis: np.
     seq = drawn[keep]
     o_len = sil_len.ravel()[drawn_rows].reshape(m, n_obj)
     shown = o_len > 0
-    o_sil = sil.reshape(m * n_obj, -1)[drawn_rows[shown.ravel()]]
+    o_sil = sil.reshape(m * n_obj, -1)[drawn_rows[shown.ravel()]].astype(np.float32)
     return _Polygons(
         [rows[i] for i in seq.tolist()], np.concatenate(inks)[seq].tolist(),
         np.cumsum(keep.sum(1)).tolist(),
@@ -343,7 +345,8 @@ def _alone_pixels(sil: np.ndarray, sil_len: np.ndarray, box: np.ndarray) -> np.n
     shift[:, 1::2] = y0[:, None]
     canvas = Image.new("L", (int(w.sum()), int(h.max())), 0)
     draw = ImageDraw.Draw(canvas).draw
-    for poly, k in zip(sil - shift.astype(np.float32), sil_len.tolist(), strict=True):
+    # float64 lists: float32 would lose the sub-pixel detail at canvas offsets of 10^4 px
+    for poly, k in zip((sil - shift).tolist(), sil_len.tolist(), strict=True):
         draw.draw_polygon(poly[:k], 1, 1)
     return np.add.reduceat(np.asarray(canvas).sum(axis=0), start)
 
