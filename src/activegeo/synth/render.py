@@ -10,10 +10,11 @@ Per view an 8-bit id image (0 = ground or sky, object index + 1) gives each targ
 visible pixels; visibility = visible pixels / pixels of the target rendered alone (the
 same silhouette drawn into an empty crop, so frame truncation counts as invisible).
 
-Speed: the polygons of all views (faces in painter's order, silhouettes, crops) are built
-at once in numpy, per group of objects with the same number of sides, so a view costs one
-ground warp plus one C-level fill per polygon; the per-target boxes, points and pixel
-counts come from one pass over the stacked id buffers.
+Speed (~0.07 CPU s a scene at 128 px on one shared core, was ~0.13): the polygons of all
+views (faces in painter's order, silhouettes, alone crops) are built at once in numpy, per
+group of objects with the same number of sides, and handed to PIL's C fill as float32
+rows, so a view costs one ground warp, one fill per polygon and one LUT + noise pass; the
+per-target boxes, points and pixel counts come from one pass over the stacked id buffers.
 """
 
 from __future__ import annotations
@@ -270,8 +271,8 @@ class _Polygons:
     """Every polygon of every view, as float32 pixel coordinate rows (x0, y0, x1, ...).
 
     PIL's polygon fill reads a float32 buffer directly, so no Python float lists are made
-    (float64 lists cost ~12 ms a scene; float32 moves a vertex by < 1e-5 px, which
-    changes a pixel in about one view in a thousand).
+    (float64 lists cost ~12 ms a scene; float32 moves a vertex by < 1e-5 px, which in a
+    64-scene build changed 2-3 pixels in 2 of 3,456 views against float64).
     ``fills`` / ``inks``: side faces and roofs of all views, far to near, view v ending at
     ``fill_end[v]``; ``outlines`` / ``outline_ids`` (object index + 1): the silhouettes for
     the id buffer in the same order, view v ending at ``outline_end[v]``.  ``sil`` (M, O,
