@@ -42,7 +42,7 @@ def test_agent_matches_the_engine_and_acquires_only_chosen_views(agent_and_data)
     for ep in ds.episodes[:5]:
         asked = []
 
-        def acquire(view_id, scene=ep.scene):
+        def acquire(view_id, scene=ep.scene, asked=asked):
             asked.append(view_id)
             return ds.load_view(scene, view_id)
 
