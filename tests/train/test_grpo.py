@@ -42,7 +42,7 @@ def test_a_few_iterations_log_finite_values_and_clipping_acts(tiny_dataset, tiny
                      **{**schedule("tiny"), "lam_move": 1e-4})
     train_grpo(cfg, progress=False)
     rows = _log(out)
-    assert [r["step"] for r in rows] == list(range(1, 7))  # 12 episodes / 2 per batch
+    assert [r["step"] for r in rows] == [1, 2, 3, 4]  # 8 episodes / 2 per batch
     for r in rows:
         assert all(k in r and math.isfinite(r[k]) for k in LOGGED)
         assert r["losses/approx_kl"] >= 0 and 0 <= r["charts/zero_var_groups"] <= 1
@@ -50,7 +50,7 @@ def test_a_few_iterations_log_finite_values_and_clipping_acts(tiny_dataset, tiny
     assert any(r["charts/clipfrac"] > 0 for r in rows)  # the passes after the first move the ratio
     assert rows[-1]["losses/approx_kl"] > 0
     m = json.loads((out / "metrics.json").read_text())
-    assert [h["step"] for h in m["history"]] == [2, 4, 6]
+    assert [h["step"] for h in m["history"]] == [2, 4]
     assert m["selected_step"] == select_entry(m["history"], m["sft_val"]["avg_views"])["step"]
     assert latest_checkpoint(out)[1]["done"]
     trained, _ = load_trained_policy(out)
@@ -94,7 +94,7 @@ def test_two_process_gloo_run(tiny_dataset, tiny_localizer, sft_run, tmp_path):
     proc = subprocess.run(
         [TORCHRUN, "--nproc_per_node=2", "--master_port=29751", "-m", "activegeo.cli.main", "train", "grpo",
          "--sft", str(sft_run), "--localizer", str(tiny_localizer), "--data", str(tiny_dataset),
-         "--out", str(out), "--preset", "tiny", "--max-episodes", "8", "--no-progress"],
+         "--out", str(out), "--preset", "tiny", "--no-progress"],
         capture_output=True, text=True, timeout=240, env={**os.environ, "OMP_NUM_THREADS": "1"})
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert latest_checkpoint(out)[1] == {"step": 2, "dir": "ckpt-0000002", "done": True}

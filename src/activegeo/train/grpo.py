@@ -108,7 +108,7 @@ class GRPOConfig:
 
 
 SCHEDULES: dict[str, dict] = {
-    "tiny": {"epochs": 1, "group": 4, "episodes_per_batch": 2, "max_episodes": 12, "lr": 3e-3,
+    "tiny": {"epochs": 1, "group": 4, "episodes_per_batch": 2, "max_episodes": 8, "lr": 3e-3,
              "val_every": 2, "val_max_episodes": 8},
     "demo": {"epochs": 2, "group": 32, "episodes_per_batch": 8, "max_episodes": 240, "lr": 1e-4,
              "val_every": 10, "val_max_episodes": 300},

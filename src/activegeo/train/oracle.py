@@ -89,7 +89,7 @@ class OracleConfig:
 # episode bounds per preset; the demo ones fit the demo's ~8 minutes of policy training
 SCHEDULES: dict[str, dict] = {
     "tiny": {"chunk": 32},
-    "demo": {"max_episodes": 2000},
+    "demo": {"max_episodes": 1500},
     "paper": {},
 }
 SCHEDULES["large"] = SCHEDULES["paper"]
