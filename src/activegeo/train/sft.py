@@ -18,6 +18,8 @@ and gradients are averaged over ranks; rank 0 saves.
 from __future__ import annotations
 
 import dataclasses
+import os
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -171,11 +173,25 @@ def record_selection(run: Path, policy: ActionPolicy, history: list[dict], best:
     """Save ``policy`` to ``<run>/best`` when the newest entry is the selected one, and write
     ``metrics.json`` (the selected entry's val metrics and the whole history)."""
     if best is history[-1]:
-        policy.save(run / BEST_DIR, extra={"selected": best})
+        _replace_best(run, policy, {"selected": best})
     metrics = {k: v for k, v in best.items() if k != "step"}
     atomic_write_json(run / METRICS_FILE, {"split": "val", "prompt": prompt, "policy": name, **metrics,
                                            "selected_step": best["step"], "history": history,
                                            **(extra or {})})
+
+
+def _replace_best(run: Path, policy: ActionPolicy, extra: dict) -> None:
+    """Write ``<run>/best`` whole in a temp folder, then swap it in by two renames: a kill
+    leaves the old or the new folder, never new weights beside the old config (between the
+    two renames there is none for an instant; the resumed run writes it again)."""
+    tmp, old = run / f".{BEST_DIR}.tmp", run / f".{BEST_DIR}.old"
+    for leftover in (tmp, old):
+        shutil.rmtree(leftover, ignore_errors=True)
+    policy.save(tmp, extra=extra)
+    if (run / BEST_DIR).exists():
+        os.replace(run / BEST_DIR, old)
+    os.replace(tmp, run / BEST_DIR)
+    shutil.rmtree(old, ignore_errors=True)
 
 
 # --- the SFT trainer ---------------------------------------------------------------------
