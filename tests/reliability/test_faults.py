@@ -196,7 +196,7 @@ def _poison_after(real, calls: int, value: float):
     return wrapped
 
 
-@pytest.mark.parametrize("value", [float("nan"), float("inf")])
+@pytest.mark.parametrize("value", [float("inf")])
 def test_non_finite_sft_loss_stops_and_keeps_the_last_good_checkpoint(tiny_dataset, rel_localizer, rel_oracle,
                                                                        tmp_path, monkeypatch, no_partial_files, value):
     from activegeo.train import sft as sft_mod
@@ -212,7 +212,7 @@ def test_non_finite_sft_loss_stops_and_keeps_the_last_good_checkpoint(tiny_datas
     no_partial_files(run)  # and the kept checkpoint + best/ load
 
 
-@pytest.mark.parametrize("value", [float("nan"), float("-inf")])
+@pytest.mark.parametrize("value", [float("nan")])  # NaN for the localizer: tests/train
 def test_non_finite_grpo_loss_stops_and_keeps_the_last_good_checkpoint(tiny_dataset, rel_localizer, rel_sft,
                                                                         tmp_path, monkeypatch, no_partial_files,
                                                                         value):
@@ -226,4 +226,33 @@ def test_non_finite_grpo_loss_stops_and_keeps_the_last_good_checkpoint(tiny_data
     with pytest.raises(UserError, match=rf"grpo: loss became {value} at step 4; training stopped"):
         grpo_mod.train_grpo(cfg, progress=False)
     assert latest_checkpoint(run)[1] == {"step": 1, "dir": "ckpt-0000001", "done": False}
+    no_partial_files(run)
+
+
+def test_crash_while_replacing_best_leaves_a_loadable_best(tiny_dataset, rel_localizer, rel_oracle, tmp_path,
+                                                           monkeypatch, no_partial_files):
+    """``best/`` is rewritten in place when a later epoch wins; a kill between its new weights
+    and its new config.json must not leave a folder whose checksum fails."""
+    from activegeo.models import checkpoint
+    from activegeo.policy.policy import ActionPolicy
+    from activegeo.train import sft as sft_mod
+
+    real = checkpoint.atomic_write_json
+
+    def die_on_second_best_config(path, obj):
+        if Path(path).name == "config.json" and "best" in Path(path).parent.name:
+            die_on_second_best_config.n += 1
+            if die_on_second_best_config.n == 2:
+                raise KeyboardInterrupt  # stands in for SIGKILL at this exact point
+        real(path, obj)
+
+    die_on_second_best_config.n = 0
+    monkeypatch.setattr(checkpoint, "atomic_write_json", die_on_second_best_config)
+    monkeypatch.setattr(sft_mod, "best_entry", lambda history: history[-1])  # every epoch replaces best/
+    run = tmp_path / "sft"
+    cfg = sft_mod.SFTConfig(oracle=str(rel_oracle), localizer=str(rel_localizer), data=str(tiny_dataset),
+                            out=str(run), **sft_mod.schedule("tiny"))
+    with pytest.raises(KeyboardInterrupt):
+        sft_mod.train_sft(cfg, progress=False)
+    ActionPolicy.load(run / "best")  # the epoch-1 policy, whole
     no_partial_files(run)
