@@ -196,9 +196,9 @@ def _poison_after(real, calls: int, value: float):
     return wrapped
 
 
-@pytest.mark.parametrize("value", [float("inf")])
-def test_non_finite_sft_loss_stops_and_keeps_the_last_good_checkpoint(tiny_dataset, rel_localizer, rel_oracle,
-                                                                       tmp_path, monkeypatch, no_partial_files, value):
+def test_inf_sft_loss_stops_and_keeps_the_last_good_checkpoint(tiny_dataset, rel_localizer, rel_oracle,
+                                                               tmp_path, monkeypatch, no_partial_files):
+    value = float("inf")
     from activegeo.train import sft as sft_mod
 
     per_epoch = -(-json.loads((rel_oracle / "trajectories.json").read_text())["decisions"] // 32)
@@ -212,10 +212,9 @@ def test_non_finite_sft_loss_stops_and_keeps_the_last_good_checkpoint(tiny_datas
     no_partial_files(run)  # and the kept checkpoint + best/ load
 
 
-@pytest.mark.parametrize("value", [float("nan")])  # NaN for the localizer: tests/train
-def test_non_finite_grpo_loss_stops_and_keeps_the_last_good_checkpoint(tiny_dataset, rel_localizer, rel_sft,
-                                                                        tmp_path, monkeypatch, no_partial_files,
-                                                                        value):
+def test_nan_grpo_loss_stops_and_keeps_the_last_good_checkpoint(tiny_dataset, rel_localizer, rel_sft,
+                                                                tmp_path, monkeypatch, no_partial_files):
+    value = float("nan")
     from activegeo.train import grpo as grpo_mod
 
     monkeypatch.setattr(grpo_mod, "grpo_loss", _poison_after(grpo_mod.grpo_loss, 4, value))  # 4 passes = iteration 0
