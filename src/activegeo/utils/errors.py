@@ -9,6 +9,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+_CONTROL = {c: f"\\x{c:02x}" for c in range(32) if c != 9} | {10: "\\n", 13: "\\r"}
+
 
 class UserError(Exception):
     """A problem with the user's input: printed as one line, exit code 2."""
@@ -20,6 +22,8 @@ class UserError(Exception):
             if line is not None:
                 where += f":{line}"
             where += ": "
-        super().__init__(where + message)
+        # one line whatever the input: names and values read from files may hold newlines
+        text = (where + message).translate(_CONTROL)
+        super().__init__(text)
         self.path = path
         self.line = line
