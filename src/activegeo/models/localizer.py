@@ -199,7 +199,20 @@ class Localizer(nn.Module):
         delta = self.box_head(h)
         centre = torch.sigmoid(torch.logit(ref.clamp(1e-4, 1 - 1e-4)) + delta[..., :2])
         boxes = torch.cat([centre, torch.sigmoid(delta[..., 2:])], dim=-1)
-        return {"pred_logits": self.class_head(h)[..., 0], "pred_boxes": boxes, "sat_attn": sat_attn}
+        # objectness = a learned logit + the target heat map's log-probability at the box
+        # centre: the score is grounded in the same map the centre auxiliary trains, so the
+        # top query is the one sitting on the likeliest cell (a free class head alone stayed
+        # near chance in the demo: top-query IoU 0.10 while the best query reached 0.53)
+        heat_at_box = torch.log_softmax(sat_attn, dim=1).gather(1, self._cell_index(centre))
+        logits = self.class_head(h)[..., 0] + heat_at_box
+        return {"pred_logits": logits, "pred_boxes": boxes, "sat_attn": sat_attn}
+
+    def _cell_index(self, centre: torch.Tensor) -> torch.Tensor:
+        """(B, Nq, 2) normalized xy -> (B, Nq) row-major index of the satellite cell holding it."""
+        gh, gw = self.sat_grid
+        col = (centre[..., 0] * gw).floor().clamp(0, gw - 1).long()
+        row = (centre[..., 1] * gh).floor().clamp(0, gh - 1).long()
+        return row * gw + col
 
     def forward(self, sat_tokens, view_tokens, view_mask, prompt: PromptBatch) -> list[dict]:
         """Satellite tokens (B, Ns, d), view tokens (B, T, N, d), view_mask (B, T) True = real
