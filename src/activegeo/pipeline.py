@@ -148,9 +148,10 @@ class Workspace:
             pol = policy if policy in BUILTIN else str(self.run_path(policy))
             engine_policy, desc = make_policy(pol, loc, tok, self.data, k, self.seed, prompt)
             t0 = time.time()
-            metrics, records = evaluate(loc, tok, ds, engine_policy, prompt, max_episodes=max_episodes)
+            limit = max_episodes or EVAL_EPISODES.get(self.preset, {}).get(split)
+            metrics, records = evaluate(loc, tok, ds, engine_policy, prompt, max_episodes=limit)
             config = {"split": split, "prompt": prompt, "localizer": str(self.run_path(localizer)),
-                      "data": str(self.data), "seed": self.seed, **desc}
+                      "data": str(self.data), "seed": self.seed, "max_episodes": limit, **desc}
             metrics = {"split": split, "prompt": prompt, **desc, "label": label or name, **(extra or {}),
                        **metrics, "seconds": round(time.time() - t0, 2)}
             write_results(out, metrics, records, config)
@@ -161,6 +162,9 @@ class Workspace:
 
 # --- the demo --------------------------------------------------------------------------
 DEMO_LAMBDA = 0.01
+# evaluation episodes per split (a seeded subset shared by every row; None = all): demo's test
+# split has ~5,400 episodes and the oracle's look-ahead alone would take ~10 of its 30 minutes
+EVAL_EPISODES = {"demo": {"test": 2000}}
 
 
 def demo_evaluations(ws: Workspace) -> list[dict]:
