@@ -164,16 +164,18 @@ class Tables:
             variants.append((f"τ = {tau}", name))
         return self._fixed_table(variants, {f"τ = {t}": v for t, v in PAPER["3a"].items()})
 
-    def _fixed_table(self, variants, paper):
-        head = "| localizer | " + " | ".join(f"{k} view(s) ours | paper" for k in FIXED_KS) + " |"
+    def _fixed_table(self, variants, paper, first: str = "localizer", ours=_mk, theirs=_pk,
+                     note: str = "mIoU (Acc@.50), test split, P+B+L."):
+        """Rows = localizer runs, columns = fixed 1/2/3/4/Random views, ours beside the paper's."""
+        head = f"| {first} | " + " | ".join(f"{k} view(s) ours | paper" for k in FIXED_KS) + " |"
         lines = [head, "|---|" + "---|---|" * len(FIXED_KS)]
         rows = []
         for label, run in variants:
             found = self.fixed_rows(run)
             rows += found
-            cells = [f"{_mk(r)} | {_pk(p)}" for r, p in zip(found, paper[label], strict=True)]
+            cells = [f"{ours(r)} | {theirs(p)}" for r, p in zip(found, paper[label], strict=True)]
             lines.append(f"| {label} | " + " | ".join(cells) + " |")
-        return "\n".join(lines) + "\n\nmIoU (Acc@.50), test split, P+B+L.", rows
+        return "\n".join(lines) + "\n\n" + note, rows
 
     def t2b(self):
         grpo = self.core()
@@ -222,16 +224,9 @@ class Tables:
         self.core()
         self.ws.localizer("multiview-every", "multiview", init="base", every_step=True)
         variants = [("first + final", "multiview"), ("every step", "multiview-every")]
-        paper = {k: [(v, None) for v in vals] for k, vals in PAPER["supervision"].items()}
-        head = "| supervision | " + " | ".join(f"{k} ours | paper" for k in FIXED_KS) + " |"
-        lines = [head, "|---|" + "---|---|" * len(FIXED_KS)]
-        rows = []
-        for label, run in variants:
-            found = self.fixed_rows(run)
-            rows += found
-            cells = [f"{r['miou']:.3f} | {p[0]:.3f}" for r, p in zip(found, paper[label], strict=True)]
-            lines.append(f"| {label} | " + " | ".join(cells) + " |")
-        return "\n".join(lines) + "\n\nmIoU, test split, P+B+L.", rows
+        return self._fixed_table(variants, PAPER["supervision"], first="supervision",
+                                 ours=lambda r: f"{r['miou']:.3f}", theirs=lambda p: f"{p:.3f}",
+                                 note="mIoU, test split, P+B+L.")
 
     def oracle_threshold(self):
         self.core()
