@@ -57,3 +57,17 @@ def test_corrupt_disk_entry_is_a_user_error(tmp_path):
     path.write_bytes(path.read_bytes()[:50])
     with pytest.raises(UserError, match="a.safetensors"):
         FeatureCache(loc, reader, "cpu", disk_dir=tmp_path).get("a")
+
+
+def test_memory_bound_evicts_least_recent_and_spills_to_disk(tmp_path):
+    loc = tiny_localizer()
+    reader = MemoryReader(["a", "b", "c"], num_views=3)
+    cache = FeatureCache(loc, reader, "cpu", disk_dir=tmp_path, max_in_memory=2)
+    a = cache.get("a")
+    cache.get_many(["b", "c"])
+    assert len(cache) == 2 and "a" not in cache._mem
+    loads = reader.loads
+    again = cache.get("a")  # read back from its file, not re-encoded
+    assert reader.loads == loads
+    assert torch.equal(again.views, a.views) and torch.equal(again.sat, a.sat)
+    assert list(cache._mem) == ["c", "a"]

@@ -25,6 +25,9 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--batch-size", type=int, default=256, help="episodes stepped together (1 = one at a time)")
     p.add_argument("--max-episodes", type=int, help="a seeded random subset of the split's episodes")
+    p.add_argument("--cache-dir", help="spill encoded scene features to this folder (reused across runs)")
+    p.add_argument("--max-cached-scenes", type=int,
+                   help="scenes kept in memory at once (least recently used go to --cache-dir or are re-encoded)")
     p.set_defaults(func=_run)
 
 
@@ -32,6 +35,7 @@ def _run(args: argparse.Namespace) -> int:
     from activegeo.data.dataset import GeoDataset
     from activegeo.eval.policies import make_policy
     from activegeo.eval.run import evaluate, write_results
+    from activegeo.models.feature_cache import FeatureCache
     from activegeo.models.prompt_encoder import parse_prompt_spec
     from activegeo.train.localizer import load_trained_localizer
 
@@ -40,7 +44,9 @@ def _run(args: argparse.Namespace) -> int:
     loc, tok, _ = load_trained_localizer(args.localizer)
     ds = GeoDataset(args.data, args.split)
     policy, desc = make_policy(args.policy, loc, tok, args.data, args.k, args.seed, args.prompt)
-    metrics, records = evaluate(loc, tok, ds, policy, args.prompt, batch_size=args.batch_size,
+    cache = FeatureCache(loc, ds, next(loc.parameters()).device, disk_dir=args.cache_dir,
+                         max_in_memory=args.max_cached_scenes)
+    metrics, records = evaluate(loc, tok, ds, policy, args.prompt, cache=cache, batch_size=args.batch_size,
                                 max_episodes=args.max_episodes)
     config = {"split": args.split, "prompt": args.prompt, "localizer": args.localizer,
               "data": args.data, "seed": args.seed, "batch_size": args.batch_size,

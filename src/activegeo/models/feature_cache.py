@@ -8,6 +8,7 @@ Works with any reader exposing the GeoDataset API (``load_satellite``, ``load_vi
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -38,15 +39,20 @@ def images_to_tensor(images: list[np.ndarray], device) -> torch.Tensor:
 class FeatureCache:
     """``cache.get(scene) -> SceneFeatures``; ``get_many(scenes)`` encodes the missing ones
     together in batches of ``batch_size`` images.  Encoding runs under ``no_grad`` with the
-    localizer's encoders in eval mode (their mode is restored afterwards)."""
+    localizer's encoders in eval mode (their mode is restored afterwards).
+
+    ``max_in_memory`` bounds the scenes held in memory (least recently used go first); with
+    ``disk_dir`` an evicted scene is read back from its file, without it it is re-encoded.
+    """
 
     def __init__(self, localizer, dataset, device, disk_dir: str | Path | None = None,
-                 batch_size: int = 128):
+                 batch_size: int = 128, max_in_memory: int | None = None):
         self.loc, self.dataset, self.device = localizer, dataset, torch.device(device)
         self.batch_size = batch_size
         self.key = localizer.encoder_hash()
         self.disk = Path(disk_dir) / self.key[:16] if disk_dir is not None else None
-        self._mem: dict[str, SceneFeatures] = {}
+        self.max_in_memory = max_in_memory
+        self._mem: OrderedDict[str, SceneFeatures] = OrderedDict()
 
     def __len__(self) -> int:
         return len(self._mem)
@@ -58,7 +64,12 @@ class FeatureCache:
         missing = [s for s in dict.fromkeys(scenes) if s not in self._mem and not self._load_disk(s)]
         if missing:
             self._encode(missing)
-        return [self._mem[s] for s in scenes]
+        found = [self._mem[s] for s in scenes]
+        for s in scenes:
+            self._mem.move_to_end(s)
+        while self.max_in_memory is not None and len(self._mem) > self.max_in_memory:
+            self._mem.popitem(last=False)  # the caller still holds what it asked for
+        return found
 
     # --- encoding ------------------------------------------------------------------------
     def _run(self, encode, images: list[np.ndarray]) -> torch.Tensor:
