@@ -94,6 +94,16 @@ def _check_dir(path, what: str) -> str:
     return str(path)
 
 
+def _load_local(model_cls, path, what: str, name: str, freeze: bool):
+    """``model_cls.from_pretrained`` from a local folder only (never a download); bad folder -> UserError."""
+    path = _check_dir(path, what)
+    try:
+        model = model_cls.from_pretrained(path, local_files_only=True)
+    except (OSError, ValueError) as exc:
+        raise UserError(f"cannot load {name} weights ({exc.__class__.__name__})", path) from None
+    return model.requires_grad_(not freeze)
+
+
 class Dinov2Encoder(nn.Module):
     """DINOv2 patch tokens (CLS dropped) projected to ``d``, plus the sine encoding.
 
@@ -105,12 +115,7 @@ class Dinov2Encoder(nn.Module):
         super().__init__()
         from transformers import Dinov2Model
 
-        path = _check_dir(path, "the dinov2 backbone")
-        try:
-            self.model = Dinov2Model.from_pretrained(path, local_files_only=True)
-        except (OSError, ValueError) as exc:
-            raise UserError(f"cannot load DINOv2 weights ({exc.__class__.__name__})", path) from None
-        self.model.requires_grad_(not freeze)
+        self.model = _load_local(Dinov2Model, path, "the dinov2 backbone", "DINOv2", freeze)
         self.patch = int(self.model.config.patch_size)
         self.proj = nn.Linear(self.model.config.hidden_size, d)
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
@@ -154,12 +159,7 @@ class CLIPTextEncoder(nn.Module):
         super().__init__()
         from transformers import CLIPTextModel
 
-        path = _check_dir(path, "the clip text encoder")
-        try:
-            self.model = CLIPTextModel.from_pretrained(path, local_files_only=True)
-        except (OSError, ValueError) as exc:
-            raise UserError(f"cannot load CLIP text weights ({exc.__class__.__name__})", path) from None
-        self.model.requires_grad_(not freeze)
+        self.model = _load_local(CLIPTextModel, path, "the clip text encoder", "CLIP text", freeze)
         self.proj = nn.Linear(self.model.config.hidden_size, d)
         self.max_len = int(self.model.config.max_position_embeddings)
 
