@@ -62,6 +62,11 @@ class Workspace:
         self.out, self.preset, self.seed, self.workers = Path(out), preset, seed, workers
         self.log = log or StageLog()
         self.progress = progress
+        # evaluations of one workspace share loaded localizers, opened splits and feature
+        # caches: base and multiview share frozen encoders, so one cache per (encoders, split)
+        self._localizers: dict[str, tuple] = {}
+        self._datasets: dict[str, object] = {}
+        self._caches: dict[tuple[str, str], object] = {}
 
     # --- paths -------------------------------------------------------------------------
     @property
@@ -135,6 +140,7 @@ class Workspace:
         from activegeo.data.dataset import GeoDataset
         from activegeo.eval.policies import BUILTIN, make_policy
         from activegeo.eval.run import evaluate, write_results
+        from activegeo.models.feature_cache import FeatureCache
         from activegeo.train.localizer import load_trained_localizer
 
         out = self.eval_path(name)
@@ -143,13 +149,21 @@ class Workspace:
             return read_json(out / "metrics.json")
 
         def go():
-            loc, tok, _ = load_trained_localizer(self.run_path(localizer))
-            ds = GeoDataset(self.data, split)
+            if localizer not in self._localizers:
+                self._localizers[localizer] = load_trained_localizer(self.run_path(localizer))[:2]
+            loc, tok = self._localizers[localizer]
+            if split not in self._datasets:
+                self._datasets[split] = GeoDataset(self.data, split)
+            ds = self._datasets[split]
+            key = (loc.encoder_hash(), split)
+            if key not in self._caches:
+                self._caches[key] = FeatureCache(loc, ds, next(loc.parameters()).device)
             pol = policy if policy in BUILTIN else str(self.run_path(policy))
             engine_policy, desc = make_policy(pol, loc, tok, self.data, k, self.seed, prompt)
             t0 = time.time()
             limit = max_episodes or EVAL_EPISODES.get(self.preset, {}).get(split)
-            metrics, records = evaluate(loc, tok, ds, engine_policy, prompt, max_episodes=limit)
+            metrics, records = evaluate(loc, tok, ds, engine_policy, prompt, cache=self._caches[key],
+                                        max_episodes=limit)
             config = {"split": split, "prompt": prompt, "localizer": str(self.run_path(localizer)),
                       "data": str(self.data), "seed": self.seed, "max_episodes": limit, **desc}
             metrics = {"split": split, "prompt": prompt, **desc, "label": label or name, **(extra or {}),

@@ -66,6 +66,22 @@ def test_detr_loss_hand_worked():
     assert t1["loss"].item() == pytest.approx(t1["ce"].item() + 5 * 0.1 + 2 * (1 - giou), abs=1e-5)
 
 
+def test_batched_one_target_path_equals_the_matcher_loop():
+    # (B, 4) targets take the batched argmin path, a list of (1, 4) the Hungarian loop
+    g = torch.Generator().manual_seed(3)
+    logits = torch.randn(6, 5, generator=g, requires_grad=True)
+    boxes = (torch.rand(6, 5, 4, generator=g) * 0.5 + 0.25).requires_grad_(True)
+    targets = torch.rand(6, 4, generator=g) * 0.5 + 0.25
+    fast = detr_loss({"pred_logits": logits, "pred_boxes": boxes}, targets)
+    loop = detr_loss({"pred_logits": logits, "pred_boxes": boxes}, list(targets[:, None]))
+    for k in ("ce", "l1", "giou", "loss"):
+        assert fast[k].item() == pytest.approx(loop[k].item(), abs=1e-6)
+    g_fast = torch.autograd.grad(fast["loss"], (logits, boxes))
+    g_loop = torch.autograd.grad(loop["loss"], (logits, boxes))
+    for a, b in zip(g_fast, g_loop, strict=True):
+        assert torch.allclose(a, b, atol=1e-6)
+
+
 def test_matcher_is_general_and_picks_the_closest():
     m = HungarianMatcher()
     logits = torch.zeros(1, 3)

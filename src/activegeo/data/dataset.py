@@ -657,8 +657,12 @@ class TargetViewDataset(torch.utils.data.Dataset):
     * ``visibility`` float, ``scene`` str, ``target`` int, ``view_id`` int, ``text`` str.
     """
 
-    def __init__(self, ds: GeoDataset, min_visibility: float = 0.15):
+    def __init__(self, ds: GeoDataset, min_visibility: float = 0.15, max_cached_satellites: int = 4096):
         self.ds = ds
+        # each satellite serves every sample of its scene (~60 per scene in ``demo``), so the
+        # decoded uint8 images are kept: PNG decoding was a quarter of a training step
+        self._satellites: dict[str, np.ndarray] = {}
+        self.max_cached_satellites = max_cached_satellites
         self.samples: list[tuple[str, int, int]] = []
         for t in ds.targets:
             ok = ds.available_views(t.scene) & (t.visibility >= min_visibility)
@@ -667,6 +671,14 @@ class TargetViewDataset(torch.utils.data.Dataset):
 
     def __len__(self) -> int:
         return len(self.samples)
+
+    def _satellite(self, scene: str) -> np.ndarray:
+        image = self._satellites.get(scene)
+        if image is None:
+            image = self.ds.load_satellite(scene)
+            if len(self._satellites) < self.max_cached_satellites:
+                self._satellites[scene] = image
+        return image
 
     def __getitem__(self, i: int) -> dict:
         scene, target_id, view_id = self.samples[i]
@@ -678,7 +690,7 @@ class TargetViewDataset(torch.utils.data.Dataset):
             point = (box[0] * view.shape[1], box[1] * view.shape[0])
         return {
             "view": to_tensor(view),
-            "satellite": to_tensor(self.ds.load_satellite(scene)),
+            "satellite": to_tensor(self._satellite(scene)),
             "sat_box": torch.as_tensor(t.sat_box, dtype=torch.float32),
             "view_box": torch.as_tensor(box, dtype=torch.float32),
             "point": torch.tensor(point, dtype=torch.float32),

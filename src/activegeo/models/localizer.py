@@ -214,17 +214,25 @@ class Localizer(nn.Module):
         row = (centre[..., 1] * gh).floor().clamp(0, gh - 1).long()
         return row * gw + col
 
-    def forward(self, sat_tokens, view_tokens, view_mask, prompt: PromptBatch) -> list[dict]:
+    def forward(self, sat_tokens, view_tokens, view_mask, prompt: PromptBatch,
+                first_and_last_only: bool = False) -> list[dict]:
         """Satellite tokens (B, Ns, d), view tokens (B, T, N, d), view_mask (B, T) True = real
-        (step 0 must be real), prompt -> list over t of ``decode`` outputs, each also holding
-        ``query`` Q_t (B, P, d) and ``prompt_pad`` (B, P).  A padded step keeps Q of the
-        step before, so its output repeats the last real one."""
+        (step 0 must be real, real steps a prefix), prompt -> list over t of ``decode``
+        outputs, each also holding ``query`` Q_t (B, P, d) and ``prompt_pad`` (B, P).  A
+        padded step keeps Q of the step before, so its output repeats the last real one.
+
+        ``first_and_last_only`` decodes just Q_1 and each sample's last real Q (a list of 2,
+        as if T were 2 with both steps real): what first + final supervision needs, and the
+        decoder is most of a training step's cost."""
         tokens, pad = self.encode_prompt(prompt)
         q = self.init_query(tokens, pad, view_tokens[:, 0])
         outs = [{**self.decode(q, pad, sat_tokens), "query": q, "prompt_pad": pad}]
         for t in range(1, view_tokens.shape[1]):
             q_new = self.update_query(q, pad, view_tokens[:, t])
             q = torch.where(view_mask[:, t, None, None], q_new, q)
+            if not first_and_last_only:
+                outs.append({**self.decode(q, pad, sat_tokens), "query": q, "prompt_pad": pad})
+        if first_and_last_only:
             outs.append({**self.decode(q, pad, sat_tokens), "query": q, "prompt_pad": pad})
         return outs
 

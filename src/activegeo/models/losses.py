@@ -31,18 +31,24 @@ def detr_loss(out: dict, targets, matcher: HungarianMatcher | None = None,
     weights = {**DETR_WEIGHTS, **(weights or {})}
     matcher = matcher or HungarianMatcher(weights["ce"], weights["l1"], weights["giou"])
     logits, boxes = out["pred_logits"], out["pred_boxes"]
-    tgts = as_target_list(targets)
-    match = matcher(logits, boxes, tgts)
     b = logits.shape[0]
-    labels = torch.zeros_like(logits)
-    l1 = logits.new_zeros(b)
-    g = logits.new_zeros(b)
-    for i, (qi, ti) in enumerate(match):
-        if len(qi):
-            labels[i, qi] = 1.0
-            pb, tb = boxes[i, qi], tgts[i][ti].to(boxes)
-            l1[i] = (pb - tb).abs().sum(-1).mean()
-            g[i] = (1 - giou(cxcywh_to_xyxy(pb), cxcywh_to_xyxy(tb))).mean()
+    if isinstance(targets, torch.Tensor):  # one box per sample: batched, no per-sample loop
+        q = matcher.match_one(logits, boxes, targets)
+        labels = F.one_hot(q, logits.shape[1]).to(logits)
+        pb, tb = boxes.gather(1, q[:, None, None].expand(-1, 1, 4))[:, 0], targets.to(boxes)
+        l1 = (pb - tb).abs().sum(-1)
+        g = 1 - giou(cxcywh_to_xyxy(pb), cxcywh_to_xyxy(tb))
+    else:
+        tgts = as_target_list(targets)
+        labels = torch.zeros_like(logits)
+        l1 = logits.new_zeros(b)
+        g = logits.new_zeros(b)
+        for i, (qi, ti) in enumerate(matcher(logits, boxes, tgts)):
+            if len(qi):
+                labels[i, qi] = 1.0
+                pb, tb = boxes[i, qi], tgts[i][ti].to(boxes)
+                l1[i] = (pb - tb).abs().sum(-1).mean()
+                g[i] = (1 - giou(cxcywh_to_xyxy(pb), cxcywh_to_xyxy(tb))).mean()
     w = labels + (1 - labels) * no_object_weight
     ce = (F.binary_cross_entropy_with_logits(logits, labels, reduction="none") * w).sum(1) / w.sum(1)
     sw = torch.ones(b, device=logits.device) if sample_weight is None else sample_weight.to(logits)

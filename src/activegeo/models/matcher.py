@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from scipy.optimize import linear_sum_assignment
 
-from activegeo.geometry.boxes import cxcywh_to_xyxy, pairwise_giou
+from activegeo.geometry.boxes import cxcywh_to_xyxy, giou, pairwise_giou
 
 
 def as_target_list(targets) -> list[torch.Tensor]:
@@ -39,3 +39,16 @@ class HungarianMatcher:
             rows, cols = linear_sum_assignment(cost.float().cpu().numpy())
             out.append((torch.as_tensor(rows, dtype=torch.long), torch.as_tensor(cols, dtype=torch.long)))
         return out
+
+    @torch.no_grad()
+    def match_one(self, pred_logits, pred_boxes, targets) -> torch.Tensor:
+        """One target per sample, batched: (B, Nq), (B, Nq, 4), targets (B, 4) -> the matched
+        query (B,) long.  With one target the assignment is the cheapest query (the same
+        cost as ``__call__``), so no per-sample loop."""
+        tgt = targets.to(pred_boxes)[:, None, :].expand_as(pred_boxes)
+        cost = (
+            -self.cost_class * torch.sigmoid(pred_logits)
+            + self.cost_l1 * (pred_boxes - tgt).abs().sum(-1)
+            - self.cost_giou * giou(cxcywh_to_xyxy(pred_boxes), cxcywh_to_xyxy(tgt))
+        )
+        return cost.argmin(dim=1)

@@ -197,7 +197,9 @@ def _multiview_step(cfg, loc, model, samples, tok, cache, step, ctx):
     subsets = random_subsets(len(trajs), g, [bool(it["text"]) for it in items])
     prompt = make_prompt_batch(items, loc.config["uav_px"], tok, subsets).to(dev)
     sat = torch.stack([f.sat for f in feats]).to(dev)
-    outs = model(sat, views, mask, prompt)
+    outs = model(sat, views, mask, prompt, first_and_last_only=not cfg.every_step)
+    if not cfg.every_step:  # outs = [step 1, each sample's last step]
+        mask = torch.ones(len(trajs), 2, dtype=torch.bool, device=dev)
     w_s, w_m, w_r = cfg.pi_weights
     return multiview_loss(outs, torch.tensor(targets, device=dev), mask, loc.sat_grid,
                           weights={"centre": 1.0 if cfg.aux_centre else 0.0},

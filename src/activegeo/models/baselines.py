@@ -1,0 +1,498 @@
+"""Passive single-view CVOGL baselines (the paper's Table 1(a)): point prompt only.
+
+Four "-style" reimplementations on our :class:`~activegeo.models.backbones.SmallCNN`, so a
+comparison with the localizer is about the method, not the backbone:
+
+* :class:`DetGeoStyle` – the click as a 4th query-image channel, map ``(1 - d / diag)^2``
+  (``d`` = a pixel's distance to the click, ``diag`` = the image diagonal), 1x1 conv 4 -> 3,
+  query CNN; the GAP query vector's cosine similarity with every satellite cell (min-max
+  normalized per sample) re-weights the satellite features; a YOLO anchor head on the
+  satellite grid, trained with softmax CE over all anchors x cells + 5 x MSE box terms.
+* :class:`OCGNetStyle` – DetGeo-style with a Gaussian click map ``exp(-d^2 / (2 sigma^2))``
+  (``d`` normalized by the image side), used as the 4th channel *and* for pooling: the
+  query descriptor is GAP + the click-map-weighted average of the query features.
+* :class:`ReCOTStyle` – K learnable tokens read the query view tokens and a Fourier prompt
+  token (cross-attention), then one shared cross-attention block over the satellite tokens
+  is applied m times; a box (sigmoid cxcywh) is read from the pooled tokens after every
+  step, all steps supervised with L1 x 5 + GIoU x 2.
+* :class:`TROGeoStyle` – one click-fused encoder (1x1 conv 4 -> 3 + SmallCNN) for both views
+  (the satellite gets an all-zero click channel), a bidirectional cross-view block, 3
+  uncertainty-refinement steps on the satellite map and the DetGeo-style anchor head on a
+  2x bilinearly upsampled satellite grid.
+
+Differences from the originals: the small CNN replaces their backbones (DarkNet / ResNet /
+Swin), TROGeo has no SAM stage (a Gaussian click map stands in for SAM's object mask and its
+uncertainty maps are learned only through the detection loss), OCGNet's location-enhancement
+and attention modules reduce to the click-weighted pooling above, and no model uses NMS.
+
+Protocol (that of :class:`~activegeo.models.localizer.Localizer`, so the trainer and the
+episode engine run them unchanged).  B batch, U / S the UAV / satellite side in pixels.
+Images are float32 (B, 3, H, W) in [0, 1]; boxes are normalized cxcywh on the satellite.
+The click is fused into the query image *before* the CNN, so ``encode_views`` returns raw
+pixel tokens (B, U*U, 3) (row-major, channels last: what the feature cache stores) and the
+query view is really encoded in ``init_query``.  ``encode_prompt`` gives the click point
+(B, 1, 2) normalized xy.  Q per model: DetGeo (B, 1, d) GAP descriptor, OCGNet (B, 2, d)
+[GAP, click-weighted average], ReCOT (B, K, d) tokens, TROGeo (B, N, d) query tokens.
+``decode`` returns ``pred_logits`` (B, K), ``pred_boxes`` (B, K, 4) and ``sat_attn``
+(B, Ns); anchor models add ``anchor_raw`` (B, gh, gw, A, 5) raw (tx, ty, tw, th, conf) with
+prediction index ``k = (row * gw + col) * A + anchor``, ReCOT adds ``step_boxes`` (B, m, 4).
+A satellite batch of 1 broadcasts over Q's batch.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from activegeo.geometry.boxes import cxcywh_to_xyxy, giou, pairwise_iou
+from activegeo.models.backbones import SmallCNN
+from activegeo.models.localizer import CrossBlock, top_box
+from activegeo.models.prompt_encoder import PromptBatch, fourier_features
+from activegeo.utils.errors import UserError
+
+W_COORD = 5.0  # DetGeo / YOLO weight of the box terms against the confidence CE
+RECOT_WEIGHTS = {"l1": 5.0, "giou": 2.0}
+LOG_WH_LIMIT = 4.0  # |tw|, |th| clamp before exp: boxes stay finite (e^4 ~ 55 x the anchor)
+
+
+def _default_anchors() -> list[list[float]]:
+    """9 anchors: sizes 0.05, 0.1, 0.18 of the side x aspect ratios 1:2, 1:1, 2:1, by area.
+    The middle one matches a ~13 px box on a 128 px satellite; they span ~0.035 to ~0.25."""
+    out = [[s * math.sqrt(r), s / math.sqrt(r)] for s in (0.05, 0.1, 0.18) for r in (0.5, 1.0, 2.0)]
+    return [[round(w, 4), round(h, 4)] for w, h in out]
+
+
+# --- click maps ---------------------------------------------------------------------------
+def _click_offsets(points: torch.Tensor, h: int, w: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B, 2) normalized xy -> dx, dy (B, h, w): pixel centre minus click, in pixels."""
+    xs = torch.arange(w, device=points.device, dtype=points.dtype) + 0.5
+    ys = torch.arange(h, device=points.device, dtype=points.dtype) + 0.5
+    dx = xs[None, None, :] - points[:, 0, None, None] * w
+    dy = ys[None, :, None] - points[:, 1, None, None] * h
+    return dx.expand(-1, h, -1), dy.expand(-1, -1, w)
+
+
+def detgeo_click_map(points: torch.Tensor, h: int, w: int) -> torch.Tensor:
+    """DetGeo's click channel: (B, 2) normalized xy -> (B, 1, h, w) = (1 - d / sqrt(h^2 + w^2))^2,
+    d in pixels; 1 at the click.  Clamped at 0 so a click outside the view stays monotone."""
+    dx, dy = _click_offsets(points, h, w)
+    d = torch.sqrt(dx * dx + dy * dy)
+    return ((1 - d / math.hypot(h, w)).clamp(min=0) ** 2)[:, None]
+
+
+def gaussian_click_map(points: torch.Tensor, h: int, w: int, sigma: float) -> torch.Tensor:
+    """Gaussian click channel: (B, 2) normalized xy -> (B, 1, h, w) = exp(-d^2 / (2 sigma^2)),
+    d and sigma as fractions of the image side; 1 at the click."""
+    dx, dy = _click_offsets(points, h, w)
+    d2 = (dx / w) ** 2 + (dy / h) ** 2
+    return torch.exp(-d2 / (2 * sigma**2))[:, None]
+
+
+# --- anchors ------------------------------------------------------------------------------
+def _shape_iou(wh_a: torch.Tensor, wh_b: torch.Tensor) -> torch.Tensor:
+    """(n, 2) x (k, 2) widths / heights -> (n, k) IoU of the two shapes centred on one point."""
+    def centred(wh):
+        return torch.cat([-wh / 2, wh / 2], dim=-1)
+    return pairwise_iou(centred(wh_a), centred(wh_b))
+
+
+def kmeans_anchors(wh: np.ndarray, k: int = 9, seed: int = 0, iters: int = 300) -> list[list[float]]:
+    """YOLO-style anchors: k-means of box shapes (n, 2) normalized w, h under the 1 - IoU
+    distance (k-means++ seeding, median update) -> k [w, h] pairs sorted by area.
+    Deterministic for a seed."""
+    wh = np.asarray(wh, dtype=np.float64)
+    if wh.ndim != 2 or wh.shape[1] != 2 or len(wh) < k or not np.isfinite(wh).all() or (wh <= 0).any():
+        raise ValueError(f"kmeans_anchors needs at least k={k} positive finite (w, h) rows, got shape {wh.shape}")
+    rng = np.random.default_rng(seed)
+    shapes = torch.from_numpy(wh)
+    centres = wh[[rng.integers(len(wh))]]
+    for _ in range(1, k):
+        dist = (1 - _shape_iou(shapes, torch.from_numpy(centres))).amin(1).numpy() ** 2
+        p = dist / dist.sum() if dist.sum() > 0 else None  # all boxes equal: any pick will do
+        centres = np.concatenate([centres, wh[[rng.choice(len(wh), p=p)]]])
+    assign = None
+    for _ in range(iters):
+        new = _shape_iou(shapes, torch.from_numpy(centres)).argmax(1).numpy()
+        if assign is not None and (new == assign).all():
+            break
+        assign = new
+        for j in range(k):
+            if (assign == j).any():  # an empty cluster keeps its centre
+                centres[j] = np.median(wh[assign == j], axis=0)
+    order = np.argsort(centres.prod(1), kind="stable")
+    return [[float(w), float(h)] for w, h in centres[order]]
+
+
+def decode_anchors(raw: torch.Tensor, anchors: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """raw (B, gh, gw, A, 5) = (tx, ty, tw, th, conf), anchors (A, 2) normalized w, h ->
+    logits (B, gh*gw*A) = conf, boxes (B, gh*gw*A, 4) normalized cxcywh with
+    cx = (col + sigmoid(tx)) / gw, cy = (row + sigmoid(ty)) / gh, w = a_w e^tw, h = a_h e^th
+    (w, h at most 1: no box is wider than the satellite)."""
+    b, gh, gw, a, _ = raw.shape
+    rows = torch.arange(gh, device=raw.device, dtype=raw.dtype)[None, :, None, None]
+    cols = torch.arange(gw, device=raw.device, dtype=raw.dtype)[None, None, :, None]
+    cx = (cols + torch.sigmoid(raw[..., 0])) / gw
+    cy = (rows + torch.sigmoid(raw[..., 1])) / gh
+    wh = anchors * torch.exp(raw[..., 2:4].clamp(-LOG_WH_LIMIT, LOG_WH_LIMIT))
+    boxes = torch.cat([cx[..., None], cy[..., None], wh.clamp(max=1.0)], dim=-1)
+    return raw[..., 4].reshape(b, -1), boxes.reshape(b, -1, 4)
+
+
+def anchor_targets(target_boxes: torch.Tensor, anchors: torch.Tensor, grid: tuple[int, int]):
+    """YOLO assignment of targets (B, 4) normalized cxcywh -> (index (B,) long into the
+    gh*gw*A predictions, t (B, 4)): the cell holding the centre, the anchor whose shape has
+    the best IoU with the box's (both centred), t = (cx*gw - col, cy*gh - row,
+    log(w / a_w), log(h / a_h))."""
+    gh, gw = grid
+    col = (target_boxes[:, 0] * gw).floor().clamp(0, gw - 1)
+    row = (target_boxes[:, 1] * gh).floor().clamp(0, gh - 1)
+    wh = target_boxes[:, 2:].clamp(min=1e-6)
+    best = _shape_iou(wh, anchors.to(wh)).argmax(1)
+    t = torch.stack([target_boxes[:, 0] * gw - col, target_boxes[:, 1] * gh - row,
+                     torch.log(wh[:, 0] / anchors[best, 0]), torch.log(wh[:, 1] / anchors[best, 1])], 1)
+    index = (row.long() * gw + col.long()) * anchors.shape[0] + best
+    return index, t
+
+
+def anchor_loss(raw: torch.Tensor, anchors: torch.Tensor, target_boxes: torch.Tensor) -> dict:
+    """DetGeo / YOLO loss of raw (B, gh, gw, A, 5) against targets (B, 4) normalized cxcywh:
+    ``conf`` = softmax CE over all cells x anchors (the assigned one is the class), ``xy`` =
+    MSE(sigmoid(tx), tx*) + MSE(sigmoid(ty), ty*), ``wh`` = MSE(tw, tw*) + MSE(th, th*), at the
+    assigned prediction; ``loss`` = conf + W_COORD * (xy + wh)."""
+    b, gh, gw, a, _ = raw.shape
+    target_boxes = target_boxes.to(raw)
+    index, t = anchor_targets(target_boxes, anchors, (gh, gw))
+    flat = raw.reshape(b, -1, 5)
+    conf = F.cross_entropy(flat[..., 4], index)
+    pick = flat[torch.arange(b, device=raw.device), index]  # (B, 5)
+    xy = F.mse_loss(torch.sigmoid(pick[:, 0]), t[:, 0]) + F.mse_loss(torch.sigmoid(pick[:, 1]), t[:, 1])
+    wh = F.mse_loss(pick[:, 2], t[:, 2]) + F.mse_loss(pick[:, 3], t[:, 3])
+    return {"conf": conf, "xy": xy, "wh": wh, "loss": conf + W_COORD * (xy + wh)}
+
+
+class AnchorHead(nn.Module):
+    """Conv 3x3 + GroupNorm + GELU + conv 1x1 to A x (tx, ty, tw, th, conf).
+
+    ``forward(fmap (B, c, gh, gw), pool)`` -> ``pred_logits`` (B, gh*gw*A), ``pred_boxes``
+    (B, gh*gw*A, 4) cxcywh, ``anchor_raw`` (B, gh, gw, A, 5) and ``sat_attn`` = the best
+    anchor's confidence per cell, max-pooled by ``pool`` (to the satellite token grid).
+    """
+
+    def __init__(self, c: int, anchors: list[list[float]]):
+        super().__init__()
+        self.register_buffer("anchors", torch.tensor(anchors, dtype=torch.float32), persistent=False)
+        a = len(anchors)
+        self.net = nn.Sequential(nn.Conv2d(c, c, 3, padding=1, bias=False), nn.GroupNorm(4, c),
+                                 nn.GELU(), nn.Conv2d(c, a * 5, 1))
+
+    def forward(self, fmap: torch.Tensor, pool: int = 1) -> dict:
+        b, _, gh, gw = fmap.shape
+        raw = self.net(fmap).permute(0, 2, 3, 1).reshape(b, gh, gw, -1, 5)
+        logits, boxes = decode_anchors(raw, self.anchors)
+        cell = raw[..., 4].amax(-1)[:, None]
+        sat_attn = (F.max_pool2d(cell, pool) if pool > 1 else cell).flatten(1)
+        return {"pred_logits": logits, "pred_boxes": boxes, "anchor_raw": raw, "sat_attn": sat_attn}
+
+
+# --- encoders -----------------------------------------------------------------------------
+class RawPixels(nn.Module):
+    """Parameter-free view "encoder": (B, 3, H, W) -> (B, H*W, 3) row-major, channels last."""
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        return images.permute(0, 2, 3, 1).reshape(images.shape[0], -1, 3)
+
+
+class ClickFusedCNN(nn.Module):
+    """Click map as a 4th channel, 1x1 conv 4 -> 3, SmallCNN: (B, 3, H, W) + click (B, 1, H, W)
+    (None = all zeros) -> tokens (B, (H/8)*(W/8), d)."""
+
+    def __init__(self, d: int, widths, extra_blocks: int):
+        super().__init__()
+        self.fuse = nn.Conv2d(4, 3, 1)
+        with torch.no_grad():  # start as the plain CNN on the image; the click weights train
+            self.fuse.weight.zero_()
+            self.fuse.weight[:, :3, 0, 0].copy_(torch.eye(3))
+            self.fuse.bias.zero_()
+        self.cnn = SmallCNN(d, tuple(widths), extra_blocks)
+
+    def forward(self, images: torch.Tensor, click: torch.Tensor | None = None) -> torch.Tensor:
+        if click is None:
+            click = images.new_zeros((images.shape[0], 1, *images.shape[2:]))
+        return self.cnn(self.fuse(torch.cat([images, click], dim=1)))
+
+
+def _tokens_to_map(tokens: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
+    """(B, h*w, c) row-major -> (B, c, h, w)."""
+    return tokens.transpose(1, 2).reshape(tokens.shape[0], tokens.shape[2], *grid)
+
+
+# --- models -------------------------------------------------------------------------------
+class _SingleViewBaseline(nn.Module):
+    """The protocol parts the four share; subclasses set the encoders, ``init_query``,
+    ``decode`` and ``single_view_loss``."""
+
+    name = ""
+
+    def __init__(self, d: int, uav_px: int):
+        super().__init__()
+        self.d, self.uav_px = d, uav_px
+        self.uav_encoder = RawPixels()
+
+    def encode_views(self, images: torch.Tensor) -> torch.Tensor:
+        """(B, 3, U, U) -> raw pixel tokens (B, U*U, 3); the CNN runs in ``init_query``."""
+        return self.uav_encoder(images)
+
+    def encode_satellite(self, images: torch.Tensor) -> torch.Tensor:
+        """(B, 3, S, S) -> satellite tokens (B, Ns, d) (+ sine positions)."""
+        return self.sat_encoder(images)
+
+    def encode_prompt(self, prompt: PromptBatch) -> tuple[torch.Tensor, torch.Tensor]:
+        """PromptBatch -> click points (B, 1, 2) normalized xy, pad (B, 1) all False."""
+        if not bool(prompt.has_point.all()):
+            raise UserError(f"{self.name} takes a point prompt (P); a prompt without a point was given")
+        points = prompt.point[:, None, :]
+        return points, torch.zeros(points.shape[:2], dtype=torch.bool, device=points.device)
+
+    def _view_images(self, view_tokens: torch.Tensor) -> torch.Tensor:
+        """Raw pixel tokens (B, U*U, 3) -> images (B, 3, U, U)."""
+        b, n, _ = view_tokens.shape
+        if n != self.uav_px**2:
+            raise ValueError(f"{self.name}: {n} view pixels, expected uav_px^2 = {self.uav_px**2}")
+        return view_tokens.reshape(b, self.uav_px, self.uav_px, 3).permute(0, 3, 1, 2)
+
+    def update_query(self, q, prompt_pad, view_tokens):
+        raise UserError(f"{self.name} is a single-view baseline: evaluate it with --policy passive")
+
+    def forward(self, sat_tokens, view_tokens, view_mask, prompt: PromptBatch) -> list[dict]:
+        """Satellite tokens (B, Ns, d), views (B, T, U*U, 3), view_mask (B, T), prompt ->
+        [decode output of the first view + ``query``, ``prompt_pad``] (later views ignored)."""
+        points, pad = self.encode_prompt(prompt)
+        q = self.init_query(points, pad, view_tokens[:, 0])
+        return [{**self.decode(q, pad, sat_tokens), "query": q, "prompt_pad": pad}]
+
+    @property
+    def state_dim(self) -> int:
+        return self.d + 5
+
+    def state_embedding(self, q, prompt_pad, out) -> torch.Tensor:
+        """(B, d + 5) detached: Q averaged over its token axis, top box cxcywh, its sigmoid score."""
+        boxes, scores = top_box(out)
+        return torch.cat([q.mean(1), boxes, scores[:, None]], dim=1).detach()
+
+    def frozen_in_multiview(self) -> list[nn.Module]:
+        return []
+
+    def encoder_hash(self) -> str:
+        """sha256 over every weight (names, dtypes, shapes, bytes): the feature cache key."""
+        h = hashlib.sha256()
+        for name, t in sorted(self.state_dict().items()):
+            t = t.detach().cpu().contiguous()
+            h.update(f"{name}:{t.dtype}:{tuple(t.shape)}".encode())
+            h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+        return h.hexdigest()
+
+
+class _AnchorBaseline(_SingleViewBaseline):
+    """Models ending in an :class:`AnchorHead` (``self.head``), trained with :func:`anchor_loss`."""
+
+    def single_view_loss(self, out: dict, target_boxes: torch.Tensor, aux_centre: bool = True) -> dict:
+        """``conf``, ``xy``, ``wh``, ``loss``; ``aux_centre`` is ignored (trained as published)."""
+        return anchor_loss(out["anchor_raw"], self.head.anchors, target_boxes)
+
+
+class DetGeoStyle(_AnchorBaseline):
+    """DetGeo-style; Q = the GAP query descriptor (B, 1, d)."""
+
+    name = "detgeo"
+
+    def __init__(self, *, uav_px: int, sat_px: int, d: int, cnn_widths, cnn_extra_blocks: int, anchors):
+        super().__init__(d, uav_px)
+        self.query_encoder = ClickFusedCNN(d, cnn_widths, cnn_extra_blocks)
+        self.sat_encoder = SmallCNN(d, tuple(cnn_widths), cnn_extra_blocks)
+        self.sat_grid = self.sat_encoder.grid(sat_px)
+        self.head = AnchorHead(d, anchors)
+
+    def _click_map(self, points: torch.Tensor) -> torch.Tensor:
+        return detgeo_click_map(points, self.uav_px, self.uav_px)
+
+    def _pool(self, tokens: torch.Tensor, click: torch.Tensor) -> torch.Tensor:
+        """Query tokens (B, N, d) -> Q (B, 1, d): global average pooling."""
+        return tokens.mean(1, keepdim=True)
+
+    def init_query(self, prompt_tokens, prompt_pad, view_tokens) -> torch.Tensor:
+        click = self._click_map(prompt_tokens[:, 0])
+        tokens = self.query_encoder(self._view_images(view_tokens), click)
+        return self._pool(tokens, click)
+
+    def decode(self, q, prompt_pad, sat_tokens) -> dict:
+        """Cosine similarity of Q's mean with every satellite cell, min-max normalized per
+        sample, re-weights the satellite features; anchor head on the satellite grid."""
+        desc = F.normalize(q.mean(1), dim=-1)
+        sim = (F.normalize(sat_tokens, dim=-1) @ desc[..., None])[..., 0]  # (B, Ns), broadcasts
+        lo, hi = sim.amin(1, keepdim=True), sim.amax(1, keepdim=True)
+        sim = (sim - lo) / (hi - lo).clamp(min=1e-6)
+        return self.head(_tokens_to_map(sat_tokens * sim[..., None], self.sat_grid))
+
+
+class OCGNetStyle(DetGeoStyle):
+    """OCGNet-style: DetGeo-style with a Gaussian click map; Q (B, 2, d) = [GAP, click-map-
+    weighted average of the query tokens].  Matching uses Q's mean, i.e. (GAP + weighted
+    average) / 2 (cosine similarity ignores the 1/2)."""
+
+    name = "ocgnet"
+
+    def __init__(self, *, click_sigma: float, **kw):
+        super().__init__(**kw)
+        self.click_sigma = click_sigma
+
+    def _click_map(self, points: torch.Tensor) -> torch.Tensor:
+        return gaussian_click_map(points, self.uav_px, self.uav_px, self.click_sigma)
+
+    def _pool(self, tokens: torch.Tensor, click: torch.Tensor) -> torch.Tensor:
+        grid = self.query_encoder.cnn.grid(self.uav_px)
+        weights = F.adaptive_avg_pool2d(click, grid).flatten(1)  # the map averaged over each token's cell
+        weights = weights / weights.sum(1, keepdim=True).clamp(min=1e-12)
+        focused = (tokens * weights[..., None]).sum(1)
+        return torch.stack([tokens.mean(1), focused], dim=1)
+
+
+class ReCOTStyle(_SingleViewBaseline):
+    """ReCOT-style; Q = K prompt-conditioned tokens (B, K, d) that have read the query view."""
+
+    name = "recot"
+
+    def __init__(self, *, uav_px: int, sat_px: int, d: int, cnn_widths, cnn_extra_blocks: int,
+                 num_tokens: int, heads: int, ffn: int, recurrent_steps: int, fourier_freqs: int):
+        super().__init__(d, uav_px)
+        self.query_encoder = SmallCNN(d, tuple(cnn_widths), cnn_extra_blocks)
+        self.sat_encoder = SmallCNN(d, tuple(cnn_widths), cnn_extra_blocks)
+        self.sat_grid = self.sat_encoder.grid(sat_px)
+        self.recurrent_steps, self.fourier_freqs = recurrent_steps, fourier_freqs
+        self.prompt_proj = nn.Linear(4 * fourier_freqs, d)
+        self.tokens = nn.Parameter(torch.randn(num_tokens, d) * 0.1)
+        self.read = CrossBlock(d, heads, ffn)
+        self.step_block = CrossBlock(d, heads, ffn)  # one block, unrolled recurrent_steps times
+        self.box_head = nn.Sequential(nn.Linear(d, d), nn.GELU(), nn.Linear(d, 4))
+        with torch.no_grad():  # start as centred boxes of ~8% of the side, like the localizer
+            self.box_head[-1].bias.copy_(torch.tensor([0.0, 0.0, -2.4, -2.4]))
+
+    def init_query(self, prompt_tokens, prompt_pad, view_tokens) -> torch.Tensor:
+        """The prompt token is added to the learnable tokens (so what they read is click-specific)
+        and is also one of the keys next to the view tokens."""
+        p = self.prompt_proj(fourier_features(prompt_tokens, self.fourier_freqs))  # (B, 1, d)
+        view = self.query_encoder(self._view_images(view_tokens))
+        return self.read(self.tokens[None] + p, torch.cat([view, p], dim=1))
+
+    def decode(self, q, prompt_pad, sat_tokens) -> dict:
+        """m recurrent steps over the satellite; ``step_boxes`` (B, m, 4), ``pred_boxes`` the
+        last (B, 1, 4), ``pred_logits`` zeros (B, 1), ``sat_attn`` (B, Ns) = scaled dot products
+        of the last pooled tokens with the satellite tokens (a diagnostic, not trained)."""
+        steps = []
+        for _ in range(self.recurrent_steps):
+            q = self.step_block(q, sat_tokens)
+            steps.append(torch.sigmoid(self.box_head(q.mean(1))))
+        step_boxes = torch.stack(steps, dim=1)
+        sat_attn = (sat_tokens @ q.mean(1)[..., None])[..., 0] / math.sqrt(self.d)
+        return {"pred_logits": step_boxes.new_zeros(step_boxes.shape[0], 1),
+                "pred_boxes": step_boxes[:, -1:], "step_boxes": step_boxes, "sat_attn": sat_attn}
+
+    def single_view_loss(self, out: dict, target_boxes: torch.Tensor, aux_centre: bool = True) -> dict:
+        """``l1`` (sum over cxcywh) and ``giou`` (1 - GIoU), each the mean over samples and
+        steps; ``loss`` = 5 l1 + 2 giou.  ``aux_centre`` is ignored (trained as published)."""
+        boxes = out["step_boxes"]
+        tgt = target_boxes.to(boxes)[:, None].expand_as(boxes)
+        terms = {"l1": (boxes - tgt).abs().sum(-1).mean(),
+                 "giou": (1 - giou(cxcywh_to_xyxy(boxes), cxcywh_to_xyxy(tgt))).mean()}
+        terms["loss"] = sum(RECOT_WEIGHTS[k] * terms[k] for k in RECOT_WEIGHTS)
+        return terms
+
+
+class _UncertaintyRefine(nn.Module):
+    """x (B, d, h, w) -> norm(x + proj(x * sigmoid(conf(x)))): a per-cell confidence map
+    re-weights the features, with a residual."""
+
+    def __init__(self, d: int):
+        super().__init__()
+        self.conf = nn.Conv2d(d, 1, 3, padding=1)
+        self.proj = nn.Conv2d(d, d, 1)
+        self.norm = nn.GroupNorm(4, d)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.norm(x + self.proj(x * torch.sigmoid(self.conf(x))))
+
+
+class TROGeoStyle(_AnchorBaseline):
+    """TROGeo-style; Q = the click-fused query tokens (B, N, d) of the shared encoder.
+    ``sat_encoder`` is that shared encoder (registered once, so no weight is stored twice)."""
+
+    name = "trogeo"
+
+    def __init__(self, *, uav_px: int, sat_px: int, d: int, cnn_widths, cnn_extra_blocks: int, anchors,
+                 heads: int, ffn: int, refine_steps: int, click_sigma: float):
+        super().__init__(d, uav_px)
+        self.sat_encoder = ClickFusedCNN(d, cnn_widths, cnn_extra_blocks)
+        self.sat_grid = self.sat_encoder.cnn.grid(sat_px)
+        self.click_sigma = click_sigma
+        self.query_to_sat = CrossBlock(d, heads, ffn)
+        self.sat_to_query = CrossBlock(d, heads, ffn)
+        self.refine = nn.ModuleList(_UncertaintyRefine(d) for _ in range(refine_steps))
+        self.upsample_conv = nn.Sequential(nn.Conv2d(d, d, 3, padding=1, bias=False),
+                                           nn.GroupNorm(4, d), nn.GELU())
+        self.head = AnchorHead(d, anchors)
+
+    def init_query(self, prompt_tokens, prompt_pad, view_tokens) -> torch.Tensor:
+        click = gaussian_click_map(prompt_tokens[:, 0], self.uav_px, self.uav_px, self.click_sigma)
+        return self.sat_encoder(self._view_images(view_tokens), click)
+
+    def decode(self, q, prompt_pad, sat_tokens) -> dict:
+        """Query tokens read the satellite, then satellite tokens read those; refinement; anchor
+        head on the 2x grid (``anchor_raw`` is (B, 2gh, 2gw, A, 5)); ``sat_attn`` is max-pooled
+        back to the token grid."""
+        q = self.query_to_sat(q, sat_tokens)
+        sat = self.sat_to_query(sat_tokens.expand(q.shape[0], -1, -1), q)
+        fmap = _tokens_to_map(sat, self.sat_grid)
+        for step in self.refine:
+            fmap = step(fmap)
+        fmap = F.interpolate(fmap, scale_factor=2, mode="bilinear", align_corners=False)
+        return self.head(self.upsample_conv(fmap), pool=2)
+
+
+# --- registry -----------------------------------------------------------------------------
+BASELINES = {"detgeo": DetGeoStyle, "ocgnet": OCGNetStyle, "recot": ReCOTStyle, "trogeo": TROGeoStyle}
+
+_COMMON = {"uav_px": 64, "sat_px": 128, "d": 64, "cnn_widths": [16, 32, 48], "cnn_extra_blocks": 1}
+_ATTENTION = {"heads": 4, "ffn": 128}
+DEFAULTS: dict[str, dict] = {
+    "detgeo": {**_COMMON, "anchors": _default_anchors()},
+    "ocgnet": {**_COMMON, "anchors": _default_anchors(), "click_sigma": 0.1},
+    "recot": {**_COMMON, **_ATTENTION, "num_tokens": 8, "recurrent_steps": 6, "fourier_freqs": 8},
+    "trogeo": {**_COMMON, **_ATTENTION, "anchors": _default_anchors(), "refine_steps": 3, "click_sigma": 0.1},
+}
+# passed by the trainer / checkpoint loader to every model; meaningless here, so dropped
+_IGNORED = frozenset({"vocab_size", "reuse_init_for_mv", "freeze_pretrained"})
+
+
+def build_baseline(architecture: str, **numbers) -> nn.Module:
+    """Build one of :data:`BASELINES` from plain numbers merged over ``DEFAULTS[architecture]``;
+    the resolved numbers plus ``"architecture"`` are kept as ``model.config``, so
+    ``build_baseline(**model.config)`` rebuilds it.  Unknown settings raise TypeError."""
+    if architecture not in BASELINES:
+        raise UserError(f"unknown baseline architecture {architecture!r} (choose from {sorted(BASELINES)})")
+    given = {k: v for k, v in numbers.items() if k not in _IGNORED}
+    unknown = set(given) - set(DEFAULTS[architecture])
+    if unknown:
+        raise TypeError(f"unknown {architecture} settings: {sorted(unknown)}")
+    cfg = {**DEFAULTS[architecture], **given}
+    cfg["cnn_widths"] = list(cfg["cnn_widths"])
+    if "anchors" in cfg:
+        cfg["anchors"] = [[float(w), float(h)] for w, h in cfg["anchors"]]
+        if not cfg["anchors"] or not all(0 < v < math.inf for pair in cfg["anchors"] for v in pair):
+            raise UserError(f"{architecture} anchors must be [w, h] pairs of positive numbers")
+    model = BASELINES[architecture](**cfg)
+    model.config = {"architecture": architecture, **cfg}
+    return model
