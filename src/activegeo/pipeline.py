@@ -89,10 +89,12 @@ class Workspace:
         return self.data
 
     def localizer(self, name: str, stage: str, init: str | None = None, **overrides) -> Path:
+        from activegeo.models.registry import merge_settings
         from activegeo.train.localizer import LocalizerTrainConfig, schedule, train_localizer
 
         run = self.run_path(name)
         settings = schedule(self.preset, stage) | overrides
+        settings["model"] = merge_settings(schedule(self.preset, stage).get("model", {}), overrides.get("model", {}))
         cfg = LocalizerTrainConfig(data=str(self.data), out=str(run), stage=stage,
                                    init=str(self.run_path(init)) if init else None, seed=self.seed,
                                    resume=True, **settings)

@@ -36,7 +36,7 @@ def point_prompt(points, has_point=None):
                        torch.zeros(b, dtype=torch.bool))
 
 
-def inputs(model, b=B, seed=0):
+def inputs(b=B, seed=0):
     g = torch.Generator().manual_seed(seed)
     sat_img, view_img = torch.rand(b, 3, 48, 48, generator=g), torch.rand(b, 3, 32, 32, generator=g)
     prompt = point_prompt(torch.rand(b, 2, generator=g) * 0.8 + 0.1)
@@ -46,7 +46,7 @@ def inputs(model, b=B, seed=0):
 @pytest.mark.parametrize("arch", sorted(BASELINES))
 def test_protocol_shapes_boxes_and_broadcast(arch):
     m = small(arch)
-    sat_img, view_img, prompt = inputs(m)
+    sat_img, view_img, prompt = inputs()
     sat = m.encode_satellite(sat_img)
     assert m.sat_grid == (6, 6) and sat.shape == (B, 36, 32)
     views = m.encode_views(view_img)
@@ -68,6 +68,11 @@ def test_protocol_shapes_boxes_and_broadcast(arch):
     else:
         grid = (12, 12) if arch == "trogeo" else (6, 6)
         assert out["anchor_raw"].shape == (B, *grid, 9, 5)
+        # sat_attn peaks at the satellite cell of the top prediction (2x2 cells on TROGeo's grid)
+        cell = out["pred_logits"].argmax(1) // 9
+        up = grid[0] // 6
+        top_cell = (cell // grid[1]) // up * 6 + (cell % grid[1]) // up
+        assert torch.equal(out["sat_attn"].argmax(1), top_cell)
     boxes = out["pred_boxes"]
     assert torch.isfinite(boxes).all() and (boxes >= 0).all() and (boxes <= 1).all()
     # candidates sharing one satellite: batch 1 broadcasts like an expanded copy
@@ -77,7 +82,8 @@ def test_protocol_shapes_boxes_and_broadcast(arch):
         torch.testing.assert_close(one[key], value, atol=1e-5, rtol=1e-5)
     # forward = the first view's decode (+ query, prompt_pad); later views ignored
     fwd = m(sat, torch.stack([views, views.flip(0)], 1), torch.ones(B, 2, dtype=torch.bool), prompt)
-    assert len(fwd) == 1 and torch.equal(fwd[0]["query"], q) and torch.equal(fwd[0]["prompt_pad"], pad)
+    assert len(fwd) == 1 and torch.equal(fwd[0]["prompt_pad"], pad)
+    torch.testing.assert_close(fwd[0]["query"], q)
     torch.testing.assert_close(fwd[0]["pred_boxes"], boxes)
     state = m.state_embedding(q, pad, out)
     top, score = top_box(out)
@@ -89,7 +95,7 @@ def test_protocol_shapes_boxes_and_broadcast(arch):
 @pytest.mark.parametrize("arch", sorted(BASELINES))
 def test_training_steps_lower_the_loss(arch):
     m = small(arch)
-    sat_img, view_img, prompt = inputs(m, b=4, seed=1)
+    sat_img, view_img, prompt = inputs(b=4, seed=1)
     targets = torch.tensor([[0.3, 0.3, 0.10, 0.12], [0.7, 0.4, 0.20, 0.10],
                             [0.5, 0.8, 0.08, 0.08], [0.2, 0.6, 0.15, 0.25]])
     opt = torch.optim.Adam(m.parameters(), lr=3e-3)
@@ -102,8 +108,8 @@ def test_training_steps_lower_the_loss(arch):
         opt.zero_grad()
         terms["loss"].backward()
         opt.step()
-        losses.append(float(terms["loss"]))
-    assert losses[-1] < 0.7 * losses[0], losses
+        losses.append(terms["loss"].item())
+    assert losses[-1] < 0.5 * losses[0], losses
     if arch != "recot":  # the click channel of the fuse conv is trained
         fuse = (m.sat_encoder if arch == "trogeo" else m.query_encoder).fuse
         assert fuse.weight[:, 3].abs().sum() > 0
@@ -160,7 +166,7 @@ def test_click_maps():
 @pytest.mark.parametrize("arch", sorted(BASELINES))
 def test_user_errors(arch):
     m = small(arch)
-    _, view_img, prompt = inputs(m)
+    _, view_img, prompt = inputs()
     points, pad = m.encode_prompt(prompt)
     q = m.init_query(points, pad, m.encode_views(view_img))
     with pytest.raises(UserError, match="single-view baseline: evaluate it with --policy passive"):
@@ -207,9 +213,24 @@ def test_config_round_trip_and_hash(arch):
         build_baseline(arch, num_queries=4)
 
 
+def test_ocgnet_descriptor_is_gap_and_click_weighted_average():
+    m = small("ocgnet")
+    _, view_img, prompt = inputs()
+    views = m.encode_views(view_img)
+    tokens = m.query_encoder(view_img, gaussian_click_map(prompt.point, 32, 32, 0.1))
+    q = m.init_query(*m.encode_prompt(prompt), views)
+    torch.testing.assert_close(q[:, 0], tokens.mean(1))
+    # a click in the top-left token cell weights that token most
+    corner = point_prompt(torch.full((B, 2), 4 / 32))
+    q_corner = m.init_query(*m.encode_prompt(corner), views)
+    d_first = (q_corner[:, 1] - tokens[:, 0]).norm(dim=1)
+    d_last = (q_corner[:, 1] - tokens[:, -1]).norm(dim=1)
+    assert (d_first < d_last).all() and not torch.allclose(q_corner[:, 1], q[:, 1])
+
+
 def test_trogeo_one_encoder_for_both_views():
     m = small("trogeo")
-    sat_img, view_img, prompt = inputs(m)
+    sat_img, view_img, prompt = inputs()
     assert not any(k.startswith("query_encoder") for k in m.state_dict())
     points, pad = m.encode_prompt(prompt)
     q = m.init_query(points, pad, m.encode_views(view_img))

@@ -36,21 +36,29 @@ def _add_localizer(sub) -> None:
     p.add_argument("--pi-weights", type=float, nargs=3, metavar=("W_S", "W_M", "W_R"))
     p.add_argument("--tau", type=float)
     p.add_argument("--every-step", action="store_true", help="ablation: supervise every step")
-    p.add_argument("--model", action="append", default=[], metavar="KEY=VALUE",
-                   help="localizer builder setting (stage single), e.g. d=96, image_backbone=dinov2, "
-                        "dinov2_path=/models/dinov2; repeatable")
+    p.add_argument("--model", action="append", default=[], metavar="NAME|KEY=VALUE",
+                   help="stage single: an architecture NAME (mopt, the default; or a passive baseline: "
+                        "detgeo, ocgnet, recot, trogeo) or a builder setting KEY=VALUE, e.g. d=96, "
+                        "image_backbone=dinov2, dinov2_path=/models/dinov2; repeatable")
     p.add_argument("--resume", action="store_true", help="continue from the run's latest checkpoint")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_run_localizer)
 
 
 def parse_model_settings(pairs: list[str]) -> dict:
-    """``["d=96", "dinov2_path=/m"]`` -> ``{"d": 96, "dinov2_path": "/m"}`` (JSON values where they parse)."""
+    """``["detgeo", "d=96", "dinov2_path=/m"]`` -> ``{"architecture": "detgeo", "d": 96,
+    "dinov2_path": "/m"}`` (a bare word names the architecture; JSON values where they parse)."""
+    from activegeo.models.registry import architectures
+
     out = {}
     for pair in pairs:
         key, sep, value = pair.partition("=")
+        if not sep and key in architectures():
+            out["architecture"] = key
+            continue
         if not sep or not key:
-            raise UserError(f"--model expects KEY=VALUE, got {pair!r}")
+            raise UserError(f"--model expects an architecture ({', '.join(architectures())}) or KEY=VALUE, "
+                            f"got {pair!r}")
         try:
             out[key] = json.loads(value)
         except json.JSONDecodeError:
@@ -59,6 +67,7 @@ def parse_model_settings(pairs: list[str]) -> dict:
 
 
 def _run_localizer(args: argparse.Namespace) -> int:
+    from activegeo.models.registry import merge_settings
     from activegeo.train.localizer import LocalizerTrainConfig, schedule, train_localizer
 
     settings = schedule(args.preset, args.stage)
@@ -66,7 +75,10 @@ def _run_localizer(args: argparse.Namespace) -> int:
                  "checkpoint_every": args.checkpoint_every, "max_scenes": args.max_scenes,
                  "tau": args.tau, "pi_weights": tuple(args.pi_weights) if args.pi_weights else None}
     settings |= {k: v for k, v in overrides.items() if v is not None}
-    settings["model"] = settings.get("model", {}) | parse_model_settings(args.model)
+    try:
+        settings["model"] = merge_settings(settings.get("model", {}), parse_model_settings(args.model))
+    except TypeError as exc:
+        raise UserError(str(exc)) from None
     cfg = LocalizerTrainConfig(
         data=args.data, out=args.out, stage=args.stage, init=args.init, seed=args.seed,
         aux_centre=not args.no_aux, dihedral=not args.no_dihedral, reuse_init=args.reuse_init,

@@ -496,3 +496,8 @@ def build_baseline(architecture: str, **numbers) -> nn.Module:
     model = BASELINES[architecture](**cfg)
     model.config = {"architecture": architecture, **cfg}
     return model
+
+
+def needs_anchors(settings: dict) -> bool:
+    """Whether the builder settings name an anchor-head baseline (the trainer fits its anchors)."""
+    return "anchors" in DEFAULTS.get(settings.get("architecture", ""), {})

@@ -95,7 +95,7 @@ _LOCALIZER_RUNTIME = {"reuse_init_for_mv", "freeze_pretrained"}
 
 def save_localizer(directory: str | Path, loc, tokenizer: WordTokenizer | None = None,
                    extra: dict | None = None) -> None:
-    """Save a :func:`~activegeo.models.localizer.build_localizer` model (uses ``loc.config``)."""
+    """Save a :func:`~activegeo.models.registry.build_model` model (uses ``loc.config``)."""
     save_checkpoint(directory, loc, LOCALIZER_KIND, loc.config, tokenizer, extra)
 
 
@@ -104,14 +104,14 @@ def load_localizer(directory: str | Path, device="cpu", **overrides):
 
     ``overrides`` may only change runtime switches (``reuse_init_for_mv``, ``freeze_pretrained``).
     """
-    from activegeo.models.localizer import build_localizer
+    from activegeo.models.registry import build_model
 
     bad = set(overrides) - _LOCALIZER_RUNTIME
     if bad:
         raise UserError(f"cannot override architecture settings {sorted(bad)} when loading", directory)
     meta, state, tokenizer = read_checkpoint(directory, LOCALIZER_KIND)
     try:
-        loc = build_localizer(**{**meta["config"], **overrides})
+        loc = build_model(**{**meta["config"], **overrides})
     except TypeError as exc:
         raise UserError(f"checkpoint config does not describe a localizer ({exc})", Path(directory) / CONFIG) from None
     load_state_strict(loc, state, Path(directory) / WEIGHTS)

@@ -262,6 +262,7 @@ class Localizer(nn.Module):
 
 
 DEFAULTS: dict = {
+    "architecture": "mopt",
     "d": 64,
     "heads": 4,
     "ffn": 128,
@@ -291,6 +292,8 @@ def build_localizer(**numbers) -> Localizer:
     if unknown:
         raise TypeError(f"unknown localizer settings: {sorted(unknown)}")
     cfg = {**DEFAULTS, **numbers}
+    if cfg["architecture"] != "mopt":
+        raise TypeError(f"build_localizer builds architecture 'mopt', not {cfg['architecture']!r}")
     cfg["cnn_widths"] = list(cfg["cnn_widths"])
     d = cfg["d"]
     kw = {k: cfg[k] for k in ("cnn_widths", "cnn_extra_blocks", "dinov2_path", "clip_path",

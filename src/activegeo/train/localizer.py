@@ -17,16 +17,18 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import torch
 from tqdm import tqdm
 
 from activegeo.data.dataset import GeoDataset, TargetViewDataset
 from activegeo.models.augment import augment_batch
+from activegeo.models.baselines import kmeans_anchors, needs_anchors
 from activegeo.models.checkpoint import load_localizer, save_localizer
 from activegeo.models.feature_cache import FeatureCache
-from activegeo.models.localizer import build_localizer
 from activegeo.models.losses import multiview_loss, single_view_loss
 from activegeo.models.prompt_encoder import make_prompt_batch
+from activegeo.models.registry import architecture_of, build_model, is_multiview
 from activegeo.models.tokenizer import WordTokenizer
 from activegeo.train.batches import (
     prompt_item,
@@ -100,7 +102,7 @@ SCHEDULES: dict[str, dict[str, dict]] = {
     "tiny": {
         "single": {"steps": 40, "batch_size": 8, "lr": 1e-3, "warmup": 5, "checkpoint_every": 20,
                    "log_every": 10, "model": {"d": 32, "ffn": 64, "num_queries": 4, "decoder_layers": 1,
-                                               "cnn_widths": [8, 16, 32], "uav_px": 32, "sat_px": 48}},
+                                               "cnn_widths": [8, 16, 32]}},
         "multiview": {"steps": 20, "batch_size": 8, "lr": 5e-4, "warmup": 2, "checkpoint_every": 10,
                       "log_every": 5},
     },
@@ -127,16 +129,29 @@ def _build_or_resume(cfg: LocalizerTrainConfig, train: GeoDataset, run: Path):
         return loc, tok, found[0]
     if cfg.stage == "single":
         tok = WordTokenizer.build(t.text for t in train.targets if t.text)
-        sizes = _image_sizes(train)
+        # image sizes come from the data: prompts are normalized by them
+        settings = {**cfg.model, **_image_sizes(train), "vocab_size": tok.vocab_size}
+        if needs_anchors(settings) and "anchors" not in settings:
+            settings["anchors"] = kmeans_anchors(_sat_box_sizes(train), seed=cfg.seed)
         try:
-            loc = build_localizer(**{**sizes, **cfg.model, "vocab_size": tok.vocab_size})
+            loc = build_model(**settings)
         except TypeError as exc:  # an unknown --model setting
             raise UserError(str(exc)) from None
         return loc, tok, None
     if not cfg.init:
         raise UserError("stage multiview needs --init: the single-view run to start from")
     loc, tok, _ = load_localizer(model_dir(Path(cfg.init)), reuse_init_for_mv=cfg.reuse_init)
+    if not is_multiview(loc):
+        raise UserError(f"--init holds a single-view {architecture_of(loc)!r} baseline; stage multiview "
+                        "needs a MoPT run", cfg.init)
     return loc, tok, None
+
+
+def _sat_box_sizes(ds: GeoDataset) -> np.ndarray:
+    """(n, 2) normalized (w, h) of the training targets' satellite boxes (for anchor fitting)."""
+    side = float(ds.load_satellite(ds.scenes[0]).shape[1])
+    boxes = np.array([t.sat_box for t in ds.targets], dtype=np.float64)
+    return (boxes[:, 2:] - boxes[:, :2]) / side
 
 
 def _image_sizes(ds: GeoDataset) -> dict:
@@ -166,11 +181,15 @@ def _single_step(cfg, loc, model, samples, tok, step, ctx, g_aug):
         sats, targets, texts, _, _ = augment_batch(sats, targets, g_aug, [it["text"] for it in items])
         items = [{**it, "text": t} for it, t in zip(items, texts, strict=True)]
     dev = ctx.device
-    prompt = make_prompt_batch(items, batch.views.shape[-1], tok, batch.subsets).to(dev)
+    # the baselines are point-prompt methods (Table 1(a)); MoPT trains on random prompt subsets
+    subsets = batch.subsets if is_multiview(loc) else [frozenset("P")] * len(items)
+    prompt = make_prompt_batch(items, batch.views.shape[-1], tok, subsets).to(dev)
     sat_tokens = loc.encode_satellite(sats.to(dev))
     view_tokens = loc.encode_views(batch.views.to(dev))[:, None]
     mask = torch.ones(view_tokens.shape[:2], dtype=torch.bool, device=dev)
     out = model(sat_tokens, view_tokens, mask, prompt)[0]
+    if not is_multiview(loc):  # a baseline trains with its own published loss
+        return loc.single_view_loss(out, targets.to(dev), aux_centre=cfg.aux_centre)
     return single_view_loss(out, targets.to(dev), loc.sat_grid,
                             weights={"centre": 1.0 if cfg.aux_centre else 0.0})
 
