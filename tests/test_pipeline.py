@@ -51,3 +51,18 @@ def test_reproduce_a_table_reuses_the_demo_runs(demo_dir, capsys):
     rows = json.loads((demo_dir / "tables" / "2b.json").read_text())["rows"]
     assert [r["label"] for r in rows] == ["passive", "SFT", "SFT+GRPO"]
     assert ": running" not in capsys.readouterr().out  # every run and evaluation was reused
+
+
+def test_reproduce_table_1a_trains_and_evaluates_the_four_baselines(demo_dir):
+    assert main(["reproduce", "--table", "1a", "--preset", "tiny", "--out", str(demo_dir), "--no-progress"]) == 0
+    text = (demo_dir / "tables" / "1a.md").read_text()
+    for label in ("DetGeo-style", "OCGNet-style", "ReCOT-style (6 steps)", "TROGeo-style", "MoPT", "ActiveMoPT"):
+        assert f"| {label} |" in text
+    assert "0.327 / 0.483 / 0.321 (1.000)" in text  # the paper's DetGeo row
+    rows = json.loads((demo_dir / "tables" / "1a.json").read_text())["rows"]
+    assert len(rows) == 12 and {r["prompt"] for r in rows} == {"P"}
+    assert [r["split"] for r in rows] == ["test", "zeroshot"] * 6
+    assert all(r["avg_views"] == 1.0 for r in rows[:10])  # baselines and MoPT are passive
+    for arch in ("detgeo", "ocgnet", "recot", "trogeo"):
+        cfg = json.loads((demo_dir / "runs" / f"baseline-{arch}" / "train_config.json").read_text())
+        assert cfg["model_resolved"]["architecture"] == arch and cfg["steps"] == 20

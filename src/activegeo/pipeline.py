@@ -88,19 +88,28 @@ class Workspace:
                                            progress=self.progress))
         return self.data
 
-    def localizer(self, name: str, stage: str, init: str | None = None, **overrides) -> Path:
+    def localizer(self, name: str, stage: str, init: str | None = None, schedule_key: str | None = None,
+                  **overrides) -> Path:
+        """Train (or reuse) a localizer run; its schedule is the preset's ``schedule_key``
+        (default: ``stage``) under ``overrides``."""
         from activegeo.models.registry import merge_settings
         from activegeo.train.localizer import LocalizerTrainConfig, schedule, train_localizer
 
         run = self.run_path(name)
-        settings = schedule(self.preset, stage) | overrides
-        settings["model"] = merge_settings(schedule(self.preset, stage).get("model", {}), overrides.get("model", {}))
+        preset_settings = schedule(self.preset, schedule_key or stage)
+        settings = preset_settings | overrides
+        settings["model"] = merge_settings(preset_settings.get("model", {}), overrides.get("model", {}))
         cfg = LocalizerTrainConfig(data=str(self.data), out=str(run), stage=stage,
                                    init=str(self.run_path(init)) if init else None, seed=self.seed,
                                    resume=True, **settings)
         self.log.run(f"localizer {name} ({stage})", run_done(run),
                      lambda: train_localizer(cfg, progress=self.progress))
         return run
+
+    def baseline(self, architecture: str) -> Path:
+        """Train (or reuse) the passive baseline ``architecture`` as run ``baseline-<architecture>``."""
+        return self.localizer(f"baseline-{architecture}", "single", schedule_key="baseline",
+                              model={"architecture": architecture})
 
     def oracle(self, name: str, localizer: str, **overrides) -> Path:
         from activegeo.train.oracle import META_FILE, OracleConfig, run_oracle, schedule

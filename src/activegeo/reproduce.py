@@ -13,13 +13,23 @@ from collections.abc import Callable
 from pathlib import Path
 
 from activegeo.pipeline import DEMO_LAMBDA, Workspace
+from activegeo.train.localizer import schedule
 from activegeo.utils.errors import UserError
 from activegeo.utils.io import atomic_write_json, atomic_write_text, read_json
 
 FIXED_KS = (1, 2, 3, 4, "random")
+BASELINE_LABELS = {"detgeo": "DetGeo-style", "ocgnet": "OCGNet-style", "recot": "ReCOT-style (6 steps)",
+                   "trogeo": "TROGeo-style"}
 
 # mIoU / Acc@.25 / Acc@.50 / views, from SPEC §11 (None where the paper gives none)
 PAPER = {
+    # Table 1(a), point prompt: (MoP-UAV test, ActiveGeo-858 zero-shot)
+    "1a": {"DetGeo-style": ((0.327, 0.483, 0.321, 1.0), (0.287, 0.487, 0.270, 1.0)),
+           "OCGNet-style": ((0.335, 0.497, 0.337, 1.0), (0.255, 0.432, 0.210, 1.0)),
+           "ReCOT-style (6 steps)": ((0.318, 0.583, 0.280, 1.0), (0.367, 0.631, 0.346, 1.0)),
+           "TROGeo-style": ((0.314, 0.586, 0.265, 1.0), (0.293, 0.536, 0.213, 1.0)),
+           "MoPT": ((0.368, 0.598, 0.405, 1.0), (0.381, 0.640, 0.379, 1.0)),
+           "ActiveMoPT": ((0.384, 0.611, 0.420, 1.291), (0.391, 0.643, 0.409, 1.195))},
     "1b": {("B", "test", "MoPT"): (0.373, 0.617, 0.407, 1.0), ("B", "test", "ActiveMoPT"): (0.389, 0.630, 0.432, 1.384),
            ("B", "zeroshot", "MoPT"): (0.386, 0.657, 0.405, 1.0), ("B", "zeroshot", "ActiveMoPT"): (0.414, 0.689, 0.451, 1.429),
            ("P+B", "test", "MoPT"): (0.375, 0.619, 0.405, 1.0), ("P+B", "test", "ActiveMoPT"): (0.395, 0.639, 0.434, 1.403),
@@ -111,7 +121,28 @@ class Tables:
 
     # --- the tables --------------------------------------------------------------------
     def t1a(self):
-        return self._prompt_table("1a", ["P"])
+        """Passive CVOGL baselines vs MoPT vs ActiveMoPT, point prompt, test and zero-shot."""
+        grpo = self.core()
+        ws = self.ws
+        runs = {label: ws.baseline(arch) for arch, label in BASELINE_LABELS.items()}
+        lines = ["| method | ours test | paper MoP-UAV | ours zero-shot | paper ActiveGeo-858 |",
+                 "|---|---|---|---|---|"]
+        table = []  # (label, test row, zero-shot row)
+        for arch, label in BASELINE_LABELS.items():
+            table.append((label, *(ws.evaluate(f"{split}-P-baseline-{arch}", runs[label].name, "passive", split,
+                                               "P", label=label) for split in ("test", "zeroshot"))))
+        (mopt_t, active_t), (mopt_z, active_z) = (self.passive_active("P", s, grpo) for s in ("test", "zeroshot"))
+        table += [("MoPT", mopt_t, mopt_z), ("ActiveMoPT", active_t, active_z)]
+        rows = []
+        for label, t, z in table:
+            paper_t, paper_z = PAPER["1a"][label]
+            lines.append(f"| {label} | {_m(t)} | {_p(paper_t)} | {_m(z)} | {_p(paper_z)} |")
+            rows += [t, z]
+        steps = {k: schedule(ws.preset, k)["steps"] for k in ("baseline", "single")}
+        note = (f"mIoU / Acc@.25 / Acc@.50 (Avg. views), point prompt. The baselines are trained for "
+                f"{steps['baseline']} steps, MoPT's base for {steps['single']} (same batch, same small CNN "
+                f"encoder): the `{ws.preset}` schedules on 2 CPU cores.")
+        return "\n".join(lines) + "\n\n" + note, rows
 
     def t1b(self):
         return self._prompt_table("1b", ["B", "P+B"])
@@ -129,9 +160,7 @@ class Tables:
                 lines.append(f"| {prompt} | {method} | {_m(t[i])} | {_p(paper.get((prompt, 'test', method)))} | "
                              f"{_m(z[i])} | {_p(paper.get((prompt, 'zeroshot', method)))} |")
                 rows += [t[i], z[i]]
-        note = ("Passive CVOGL baselines (DetGeo, OCGNet, ReCOT, TROGeo) are not in this table: "
-                "they are not implemented yet (issue 6)." if key == "1a" else "")
-        return "\n".join(lines) + ("\n\n" + note if note else ""), rows
+        return "\n".join(lines), rows
 
     def t1c(self):
         grpo = self.core()

@@ -105,17 +105,24 @@ SCHEDULES: dict[str, dict[str, dict]] = {
                                                "cnn_widths": [8, 16, 32]}},
         "multiview": {"steps": 20, "batch_size": 8, "lr": 5e-4, "warmup": 2, "checkpoint_every": 10,
                       "log_every": 5},
+        "baseline": {"steps": 20, "batch_size": 8, "lr": 1e-3, "warmup": 5, "checkpoint_every": 10,
+                     "log_every": 5, "model": {"d": 32, "cnn_widths": [8, 16, 32]}},
     },
     "demo": {
         "single": {"steps": 4000, "batch_size": 32, "lr": 5e-4, "warmup": 150, "checkpoint_every": 250},
         "multiview": {"steps": 1500, "batch_size": 32, "lr": 2e-4, "warmup": 50, "checkpoint_every": 250,
                       "max_scenes": 600},
+        # the passive baselines of Table 1(a) (stage single): a shorter schedule than MoPT's
+        # 4,000 steps, because on 2 CPU cores they cost 1.5-3.5x a MoPT step each
+        "baseline": {"steps": 1500, "batch_size": 32, "lr": 5e-4, "warmup": 150, "checkpoint_every": 250},
     },
 }
 SCHEDULES["paper"] = SCHEDULES["large"] = SCHEDULES["demo"]
 
 
 def schedule(preset: str, stage: str) -> dict:
+    """A preset's settings for ``stage`` (single, multiview, or baseline: stage single of a
+    passive baseline)."""
     if preset not in SCHEDULES:
         raise UserError(f"unknown schedule preset {preset!r} (choose from {sorted(SCHEDULES)})")
     return dict(SCHEDULES[preset][stage])
