@@ -6,15 +6,20 @@ decoded.  Without the cache the step must encode the satellite and every candida
 with it, it looks the tokens up.  Both paths must give the same boxes (within 1e-5).
 
     PYTHONPATH=src python benchmarks/feature_cache.py [--data DIR --split test] [--threads 1]
+    PYTHONPATH=src python benchmarks/feature_cache.py --backbone dinov2-s --uav-px 224 --sat-px 448
 
-Without ``--data`` it uses random images of the demo sizes held in memory (so the uncached
-path pays for encoding only, not for reading files).  The last line is the speed ratio.
+Without ``--data`` it uses random images held in memory (so the uncached path pays for
+encoding only, not for reading files), of the demo sizes unless ``--uav-px/--sat-px`` say
+otherwise.  ``--backbone dinov2-s`` swaps the small CNN for a randomly initialized DINOv2
+ViT-S/14 (the paper's encoder size, built locally, nothing downloaded): the cache's value
+grows with the encoder's cost.  The last line is the speed ratio.
 """
 
 from __future__ import annotations
 
 import argparse
 import statistics
+import tempfile
 import time
 
 import numpy as np
@@ -45,12 +50,25 @@ class RandomReader:
         return np.ones(self.num_views, dtype=bool)
 
 
+def _random_vit_s(folder: str) -> str:
+    """A randomly initialized DINOv2 ViT-S/14 saved to ``folder`` (needs ``transformers``)."""
+    from transformers import Dinov2Config, Dinov2Model
+
+    cfg = Dinov2Config(hidden_size=384, num_hidden_layers=12, num_attention_heads=6,
+                       intermediate_size=1536, patch_size=14, image_size=518)
+    Dinov2Model(cfg).save_pretrained(folder)
+    return folder
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", help="dataset root (default: random in-memory images)")
     ap.add_argument("--split", default="test")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--backbone", choices=("cnn", "dinov2-s"), default="cnn")
+    ap.add_argument("--uav-px", type=int, default=64, help="random images: UAV side")
+    ap.add_argument("--sat-px", type=int, default=128, help="random images: satellite side")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -62,10 +80,13 @@ def main() -> None:
         uav_px = reader.load_view(scene, int(np.flatnonzero(reader.available_views(scene))[0]) + 1).shape[0]
         sat_px = reader.load_satellite(scene).shape[0]
     else:
-        uav_px, sat_px = 64, 128
+        uav_px, sat_px = args.uav_px, args.sat_px
         reader = RandomReader(54, uav_px, sat_px)
         scene = "s0"
-    loc = build_localizer(uav_px=uav_px, sat_px=sat_px, vocab_size=100).eval()
+    backbone = {}
+    if args.backbone == "dinov2-s":
+        backbone = {"image_backbone": "dinov2", "dinov2_path": _random_vit_s(tempfile.mkdtemp())}
+    loc = build_localizer(uav_px=uav_px, sat_px=sat_px, vocab_size=100, **backbone).eval()
     avail = np.asarray(reader.available_views(scene))
     ids = [v for v in range(1, reader.num_views + 1) if avail[v - 1]]
     initial, cands = ids[0], ids[1:]
@@ -104,7 +125,8 @@ def main() -> None:
             return statistics.median(runs)
 
         t_cached, t_uncached = timed(cached), timed(uncached)
-    print(f"candidates {k}, UAV {uav_px} px, satellite {sat_px} px, threads {args.threads}")
+    print(f"backbone {args.backbone}, candidates {k}, UAV {uav_px} px, satellite {sat_px} px, "
+          f"threads {args.threads}")
     print(f"cached   {t_cached * 1e3:.2f} ms per step")
     print(f"uncached {t_uncached * 1e3:.2f} ms per step (outputs equal within 1e-5)")
     print(f"speed ratio {t_uncached / t_cached:.1f}x")

@@ -80,6 +80,11 @@ def test_protocol_shapes_boxes_and_broadcast(arch):
     expanded = m.decode(q, pad, sat[:1].expand(B, -1, -1))
     for key, value in expanded.items():
         torch.testing.assert_close(one[key], value, atol=1e-5, rtol=1e-5)
+    # the engine's path: distinct satellites + a row -> satellite index
+    index = torch.arange(B).flip(0)
+    indexed, gathered = m.decode(q, pad, sat, sat_index=index), m.decode(q, pad, sat[index])
+    for key, value in gathered.items():
+        torch.testing.assert_close(indexed[key], value, atol=1e-5, rtol=1e-5)
     # forward = the first view's decode (+ query, prompt_pad); later views ignored
     fwd = m(sat, torch.stack([views, views.flip(0)], 1), torch.ones(B, 2, dtype=torch.bool), prompt)
     assert len(fwd) == 1 and torch.equal(fwd[0]["prompt_pad"], pad)

@@ -95,6 +95,21 @@ def test_satellite_batch_one_broadcasts():
         assert torch.allclose(a[k], b[k], atol=1e-6)
 
 
+def test_sat_index_reads_distinct_satellites_per_row():
+    # the engine's path: 2 distinct satellites, rows 0 and 2 on satellite 1, row 1 on satellite 0
+    loc = tiny_localizer()
+    sat, views = _inputs(loc)
+    prompt = random_prompt(3)
+    index = torch.tensor([1, 0, 1])
+    with torch.no_grad():
+        tokens, pad = loc.encode_prompt(prompt)
+        q = loc.init_query(tokens, pad, views[:, 0])
+        shared = loc.decode(q, pad, sat[:2], sat_index=index)
+        copied = loc.decode(q, pad, sat[:2][index])
+    for k in copied:
+        assert torch.allclose(shared[k], copied[k], atol=1e-5)
+
+
 def test_padding_prompt_tokens_do_not_matter():
     loc = tiny_localizer()
     sat, views = _inputs(loc)

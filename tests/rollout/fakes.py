@@ -71,7 +71,9 @@ class FakeLocalizer(nn.Module):
             return view_tokens[:, :1].expand(-1, Q.shape[1], -1).clone()
         return Q + torch.tanh(view_tokens.mean(1, keepdim=True) @ self.mv)
 
-    def decode(self, Q, prompt_pad, sat_tokens):
+    def decode(self, Q, prompt_pad, sat_tokens, sat_index=None):
+        if sat_index is not None:  # the Localizer protocol: distinct satellites + row index
+            sat_tokens = sat_tokens[sat_index]
         q = Q.mean(1)  # (B, d)
         if self.scripted:
             boxes = torch.stack([q[:, :4], torch.tensor([0.5, 0.5, 0.1, 0.1]).expand(len(q), 4)], 1)

@@ -34,6 +34,8 @@ class Attention(nn.Module):
     ``heat`` (B, Lk) with vectors ``k_heat``, ``v_heat`` (d,) acts as if ``heat * k_heat`` and
     ``heat * v_heat`` were added to the projected keys and values, without building those
     (B, Lk, d) tensors: the key term becomes a logit bias, the value term a weighted sum.
+    ``kv_index`` (B,) long: ``kv`` holds S distinct rows and row b of ``x`` reads row
+    ``kv_index[b]``; keys and values are projected once per distinct row.
     """
 
     def __init__(self, d: int, heads: int):
@@ -47,10 +49,12 @@ class Attention(nn.Module):
         b, n, d = x.shape
         return x.view(b, n, self.heads, d // self.heads).transpose(1, 2)
 
-    def forward(self, x, kv, key_pad=None, heat=None, k_heat=None, v_heat=None):
+    def forward(self, x, kv, key_pad=None, heat=None, k_heat=None, v_heat=None, kv_index=None):
         h, dh = self.heads, x.shape[-1] // self.heads
         q = self._split(self.q(x)) / math.sqrt(dh)  # (B, h, Lq, dh)
         k, v = self._split(self.k(kv)), self._split(self.v(kv))  # (Bk, h, Lk, dh)
+        if kv_index is not None:
+            k, v = k[kv_index], v[kv_index]
         shared = k.shape[0] == 1 and q.shape[0] > 1
         # one shared kv: einsum folds the batch into the rows instead of copying kv B times
         logits = torch.einsum("bhqd,hkd->bhqk", q, k[0]) if shared else q @ k.transpose(-1, -2)
@@ -79,8 +83,8 @@ class CrossBlock(nn.Module):
         self.ffn = _ffn(d, ffn)
         self.norm2 = nn.LayerNorm(d)
 
-    def forward(self, x, kv, key_pad=None):
-        x = self.norm1(x + self.attn(x, kv, key_pad))
+    def forward(self, x, kv, key_pad=None, kv_index=None):
+        x = self.norm1(x + self.attn(x, kv, key_pad, kv_index=kv_index))
         return self.norm2(x + self.ffn(x))
 
 
@@ -97,11 +101,11 @@ class DecoderLayer(nn.Module):
         self.ffn = _ffn(d, ffn)
         self.norms = nn.ModuleList(nn.LayerNorm(d) for _ in range(3))
 
-    def forward(self, h, q_tokens, prompt_pad, sat, heat):
+    def forward(self, h, q_tokens, prompt_pad, sat, heat, sat_index=None):
         ctx = torch.cat([h, q_tokens], dim=1)
         pad = torch.cat([prompt_pad.new_zeros(h.shape[:2]), prompt_pad], dim=1)
         h = self.norms[0](h + self.self_attn(h, ctx, pad))
-        h = self.norms[1](h + self.cross_attn(h, sat, None, heat, self.k_heat, self.v_heat))
+        h = self.norms[1](h + self.cross_attn(h, sat, None, heat, self.k_heat, self.v_heat, sat_index))
         return self.norms[2](h + self.ffn(h))
 
 
@@ -181,20 +185,28 @@ class Localizer(nn.Module):
         return block(q, view_tokens).masked_fill(prompt_pad[..., None], 0.0)
 
     # --- prediction ------------------------------------------------------------------
-    def decode(self, q, prompt_pad, sat_tokens) -> dict:
+    def decode(self, q, prompt_pad, sat_tokens, sat_index=None) -> dict:
         """Q (B, P, d), pad (B, P), satellite tokens (B or 1, Ns, d) ->
         ``pred_logits`` (B, Nq) objectness logits, ``pred_boxes`` (B, Nq, 4) normalized
-        cxcywh, ``sat_attn`` (B, Ns) target-cell logits."""
+        cxcywh, ``sat_attn`` (B, Ns) target-cell logits.
+
+        With ``sat_index`` (B,) long, ``sat_tokens`` (S, Ns, d) holds S distinct satellites
+        and row b reads satellite ``sat_index[b]``: every satellite-side projection then runs
+        once per satellite, not once per row (episodes of one scene share it)."""
         b, scale = q.shape[0], 1.0 / math.sqrt(self.d)
-        qs = self.attn_sat(q, sat_tokens).masked_fill(prompt_pad[..., None], 0.0)
+
+        def per_row(x):  # a projection of the satellites -> one per row
+            return x if sat_index is None else x[sat_index]
+
+        qs = self.attn_sat(q, sat_tokens, kv_index=sat_index).masked_fill(prompt_pad[..., None], 0.0)
         pooled = self.heat_q(masked_mean(qs, prompt_pad))
         # matmul broadcasts a batch-1 satellite over the queries' batch
-        sat_attn = (self.heat_s(sat_tokens) @ pooled[..., None])[..., 0] * scale
+        sat_attn = (per_row(self.heat_s(sat_tokens)) @ pooled[..., None])[..., 0] * scale
         heat = torch.log1p(torch.softmax(sat_attn, dim=1) * sat_attn.shape[1])
         h = self.query_embed.expand(b, -1, -1)
         for layer in self.decoder:
-            h = layer(h, qs, prompt_pad, sat_tokens, heat)
-        ref_logits = self.ref_q(h) @ self.ref_s(sat_tokens).transpose(1, 2) * scale
+            h = layer(h, qs, prompt_pad, sat_tokens, heat, sat_index)
+        ref_logits = self.ref_q(h) @ per_row(self.ref_s(sat_tokens)).transpose(1, 2) * scale
         ref = torch.softmax(ref_logits + sat_attn[:, None, :], dim=-1) @ self.cell_centres
         delta = self.box_head(h)
         centre = torch.sigmoid(torch.logit(ref.clamp(1e-4, 1 - 1e-4)) + delta[..., :2])

@@ -222,7 +222,7 @@ class EpisodeBatch:
         return xyxy, score
 
     def _decode(self, rows: torch.Tensor, view_ids: torch.Tensor, first: bool = False) -> None:
-        out = self.loc.decode(self.Q[rows], self.pad[rows], self.sat[self.scene_idx[rows]])
+        out = self.loc.decode(self.Q[rows], self.pad[rows], self.sat, sat_index=self.scene_idx[rows])
         xyxy, score = self._boxes_px(out)
         state = self.loc.state_embedding(self.Q[rows], self.pad[rows], out).detach()
         if first:
