@@ -66,3 +66,13 @@ def test_reproduce_table_1a_trains_and_evaluates_the_four_baselines(demo_dir):
     for arch in ("detgeo", "ocgnet", "recot", "trogeo"):
         cfg = json.loads((demo_dir / "runs" / f"baseline-{arch}" / "train_config.json").read_text())
         assert cfg["model_resolved"]["architecture"] == arch and cfg["steps"] == 20
+
+
+def test_reproduce_aux_table_trains_a_base_without_the_auxiliary(demo_dir):
+    assert main(["reproduce", "--table", "aux", "--preset", "tiny", "--out", str(demo_dir), "--no-progress"]) == 0
+    rows = json.loads((demo_dir / "tables" / "aux.json").read_text())["rows"]
+    assert [r["label"] for r in rows] == ["with the auxiliary"] * 2 + ["without the auxiliary"] * 2
+    cfg = json.loads((demo_dir / "runs" / "base-noaux" / "train_config.json").read_text())
+    assert cfg["aux_centre"] is False
+    with_aux = json.loads((demo_dir / "runs" / "base" / "train_config.json").read_text())
+    assert with_aux["aux_centre"] is True and with_aux["steps"] == cfg["steps"]

@@ -294,6 +294,25 @@ class Tables:
                             label="without history")]
         return self._method_table(rows, PAPER["history"], ["with history", "without history"])
 
+    def aux(self):
+        """Ours (SPEC §5): the single-view base with and without the target-centre auxiliary."""
+        ws = self.ws
+        ws.build_data()
+        ws.localizer("base", "single")
+        ws.localizer("base-noaux", "single", aux_centre=False)
+        lines = ["| base localizer | test P+B+L | zero-shot P+B |", "|---|---|---|"]
+        rows = []
+        for label, run in (("with the auxiliary", "base"), ("without the auxiliary", "base-noaux")):
+            # the base's passive evaluations are the demo's own
+            suffix = "passive" if run == "base" else f"{run}-passive"
+            found = [ws.evaluate(f"{split}-{prompt.replace('+', '')}-{suffix}", run, "passive", split, prompt,
+                                 label=label) for split, prompt in (("test", "P+B+L"), ("zeroshot", "P+B"))]
+            lines.append(f"| {label} | {_m(found[0])} | {_m(found[1])} |")
+            rows += found
+        note = ("mIoU / Acc@.25 / Acc@.50 (views), passive (1 view). Not in the paper: the auxiliary is "
+                "ours (cross-entropy of the satellite-cell logits against the target centre's cell).")
+        return "\n".join(lines) + "\n\n" + note, rows
+
     def delta_rho(self):
         self.core()
         ws = self.ws
@@ -319,6 +338,7 @@ TABLES: dict[str, tuple[str, Callable[[Tables], tuple[str, list]]]] = {
     "view-distribution": ("Appendix: viewpoints chosen at steps 2 and 3", Tables.view_distribution),
     "history": ("Appendix: observation-history embedding on / off", Tables.history),
     "delta-rho": ("Appendix: Δρ fallback reward on / off", Tables.delta_rho),
+    "aux": ("Ours: the target-centre auxiliary on / off (single-view base)", Tables.aux),
 }
 
 

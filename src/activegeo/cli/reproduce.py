@@ -15,10 +15,12 @@ def register(subparsers) -> None:
         description="Run or reuse the runs a table needs (resumable, shared between tables) and "
         "write OUT/tables/<T>.md and .json with the paper's numbers beside ours. Each run uses "
         "the demo schedule: on 2 CPU cores the shared core runs (data, base, multiview, oracle, "
-        "SFT, GRPO) take about 30 minutes once; then 1a/1b/1c/2b/view-distribution take a few "
-        "minutes of evaluation, 2a/3a/supervision/3b/history/delta-rho about 10-20 minutes "
-        "(1-2 extra runs each), oracle-threshold about 5 minutes, pi-weights about an hour "
-        f"(9 extra multi-view runs). Tables: {listing}.",
+        "SFT, GRPO) take about 30 minutes once; then 1b/1c/2b/view-distribution take a few "
+        "minutes of evaluation, 1a about 45 minutes (4 passive baselines, 7-20 minutes each), "
+        "2a/3a/supervision/3b/history/delta-rho about 10-20 minutes (1-2 extra runs each), "
+        "oracle-threshold about 5 minutes, aux about 15 minutes (1 extra base run), pi-weights "
+        "about an hour (9 extra multi-view runs). "
+        f"Tables: {listing}.",
     )
     p.add_argument("--table", required=True, choices=list(TABLES))
     p.add_argument("--preset", default="demo")
