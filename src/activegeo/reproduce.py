@@ -308,7 +308,7 @@ class Tables:
             found = [ws.evaluate(f"{split}-{prompt.replace('+', '')}-{suffix}", run, "passive", split, prompt,
                                  label=label) for split, prompt in (("test", "P+B+L"), ("zeroshot", "P+B"))]
             lines.append(f"| {label} | {_m(found[0])} | {_m(found[1])} |")
-            rows += found
+            rows += [{**r, "label": label} for r in found]  # a reused evaluation has the demo's label
         note = ("mIoU / Acc@.25 / Acc@.50 (views), passive (1 view). Not in the paper: the auxiliary is "
                 "ours (cross-entropy of the satellite-cell logits against the target centre's cell).")
         return "\n".join(lines) + "\n\n" + note, rows
