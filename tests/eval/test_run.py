@@ -10,6 +10,7 @@ from activegeo.data.dataset import GeoDataset
 from activegeo.eval.policies import make_policy
 from activegeo.eval.run import evaluate, miou_by_step, subsample
 from activegeo.models.checkpoint import save_localizer
+from activegeo.models.feature_cache import FeatureCache
 from activegeo.models.localizer import build_localizer
 from activegeo.models.tokenizer import WordTokenizer
 from activegeo.train.common import checkpoint_dir, publish_checkpoint
@@ -55,6 +56,18 @@ def test_fixed_k_takes_k_views_and_oracle_beats_passive(tiny_dataset, tiny_model
     oracle, recs = evaluate(loc, tok, ds, make_policy("oracle")[0], "P+B", max_episodes=30)
     assert oracle["miou"] >= passive["miou"]
     assert all(r.num_views <= 7 for r in recs)
+
+
+def test_a_given_cache_is_filled_and_reused_even_when_empty(tiny_dataset, tiny_model):
+    loc, tok = tiny_model
+    ds = GeoDataset(tiny_dataset, "test")
+    cache = FeatureCache(loc, ds, "cpu")
+    policy, _ = make_policy("passive")
+    evaluate(loc, tok, ds, policy, "P+B+L", cache=cache, max_episodes=10)
+    assert len(cache) > 0  # the caller's (empty) cache was used, not a private one
+    filled = len(cache)
+    evaluate(loc, tok, ds, policy, "P+B+L", cache=cache, max_episodes=10)
+    assert len(cache) == filled
 
 
 def test_miou_by_step_and_subsample():

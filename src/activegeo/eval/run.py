@@ -69,7 +69,8 @@ def evaluate(loc, tokenizer, ds: GeoDataset, policy, prompt: str = "P+B+L",
         raise UserError(f"the {architecture_of(loc)!r} baseline takes a point prompt only: use --prompt P "
                         f"(got {prompt!r})")
     eps = subsample(ds.episodes if episodes is None else episodes, max_episodes)
-    cache = cache or FeatureCache(loc, ds, next(loc.parameters()).device)
+    if cache is None:  # not ``cache or``: an empty shared cache has len 0 and would be replaced
+        cache = FeatureCache(loc, ds, next(loc.parameters()).device)
     specs = episode_specs(ds, eps)
     batch = prompt_batch(ds, eps, tokenizer, prompt)
     sat_px = int(ds.load_satellite(eps[0].scene).shape[1])
