@@ -113,7 +113,7 @@ SCHEDULES: dict[str, dict[str, dict]] = {
         "multiview": {"steps": 1500, "batch_size": 32, "lr": 2e-4, "warmup": 50, "checkpoint_every": 250,
                       "max_scenes": 600},
         # the passive baselines of Table 1(a) (stage single): a shorter schedule than MoPT's
-        # 4,000 steps, because on 2 CPU cores they cost 1.5-3.5x a MoPT step each
+        # 4,000 steps, for CPU time (0.26-0.77 s a step on 1 thread, against MoPT's 0.17 on 2)
         "baseline": {"steps": 1500, "batch_size": 32, "lr": 5e-4, "warmup": 150, "checkpoint_every": 250},
     },
 }
