@@ -160,13 +160,14 @@ class Workspace:
             return read_json(out / "metrics.json")
 
         def go():
-            if localizer not in self._localizers:
-                self._localizers[localizer] = load_trained_localizer(self.run_path(localizer))[:2]
-            loc, tok = self._localizers[localizer]
+            if localizer not in self._localizers:  # hashed once: the cache key of its encoders
+                loc, tok, _ = load_trained_localizer(self.run_path(localizer))
+                self._localizers[localizer] = (loc, tok, loc.encoder_hash())
+            loc, tok, encoders = self._localizers[localizer]
             if split not in self._datasets:
                 self._datasets[split] = GeoDataset(self.data, split)
             ds = self._datasets[split]
-            key = (loc.encoder_hash(), split)
+            key = (encoders, split)
             if key not in self._caches:
                 self._caches[key] = FeatureCache(loc, ds, next(loc.parameters()).device)
             pol = policy if policy in BUILTIN else str(self.run_path(policy))

@@ -17,9 +17,7 @@ from activegeo.data.dataset import Episode, GeoDataset
 from activegeo.eval.metrics import summarize, view_histograms
 from activegeo.models.feature_cache import FeatureCache
 from activegeo.models.prompt_encoder import PromptBatch, make_prompt_batch, parse_prompt_spec
-from activegeo.models.registry import architecture_of, is_multiview
 from activegeo.rollout.engine import EpisodeRecord, EpisodeSpec, run_episodes
-from activegeo.utils.errors import UserError
 from activegeo.utils.io import atomic_write_json, atomic_write_jsonl
 
 TEST_PROMPTS = ("P", "B", "L", "P+B", "P+L", "B+L", "P+B+L")
@@ -65,9 +63,7 @@ def evaluate(loc, tokenizer, ds: GeoDataset, policy, prompt: str = "P+B+L",
     ``miou_by_step``, ``view_histograms`` ({step: shares over viewpoints 1..M}),
     ``stop_reasons`` (counts).
     """
-    if parse_prompt_spec(prompt) != {"P"} and not is_multiview(loc):
-        raise UserError(f"the {architecture_of(loc)!r} baseline takes a point prompt only: use --prompt P "
-                        f"(got {prompt!r})")
+    parse_prompt_spec(prompt)
     eps = subsample(ds.episodes if episodes is None else episodes, max_episodes)
     if cache is None:  # not ``cache or``: an empty shared cache has len 0 and would be replaced
         cache = FeatureCache(loc, ds, next(loc.parameters()).device)

@@ -41,7 +41,6 @@ A satellite batch of 1 broadcasts over Q's batch.
 
 from __future__ import annotations
 
-import hashlib
 import math
 
 import numpy as np
@@ -51,7 +50,7 @@ from torch import nn
 
 from activegeo.geometry.boxes import cxcywh_to_xyxy, giou, pairwise_iou
 from activegeo.models.backbones import SmallCNN
-from activegeo.models.localizer import CrossBlock, top_box
+from activegeo.models.localizer import CrossBlock, top_box, weights_sha256
 from activegeo.models.prompt_encoder import PromptBatch, fourier_features
 from activegeo.utils.errors import UserError
 
@@ -260,6 +259,8 @@ class _SingleViewBaseline(nn.Module):
         """PromptBatch -> click points (B, 1, 2) normalized xy, pad (B, 1) all False."""
         if not bool(prompt.has_point.all()):
             raise UserError(f"{self.name} takes a point prompt (P); a prompt without a point was given")
+        if bool(prompt.has_box.any() or prompt.has_text.any()):
+            raise UserError(f"the {self.name!r} baseline takes a point prompt only: use --prompt P")
         points = prompt.point[:, None, :]
         return points, torch.zeros(points.shape[:2], dtype=torch.bool, device=points.device)
 
@@ -293,13 +294,8 @@ class _SingleViewBaseline(nn.Module):
         return []
 
     def encoder_hash(self) -> str:
-        """sha256 over every weight (names, dtypes, shapes, bytes): the feature cache key."""
-        h = hashlib.sha256()
-        for name, t in sorted(self.state_dict().items()):
-            t = t.detach().cpu().contiguous()
-            h.update(f"{name}:{t.dtype}:{tuple(t.shape)}".encode())
-            h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
-        return h.hexdigest()
+        """sha256 over every weight: the feature cache key (the query CNN runs in init_query)."""
+        return weights_sha256(self.state_dict())
 
 
 class _AnchorBaseline(_SingleViewBaseline):

@@ -115,6 +115,16 @@ def masked_mean(tokens: torch.Tensor, pad: torch.Tensor) -> torch.Tensor:
     return (tokens * keep).sum(1) / keep.sum(1).clamp(min=1.0)
 
 
+def weights_sha256(tensors: dict[str, torch.Tensor]) -> str:
+    """sha256 over named tensors (names, dtypes, shapes, bytes), in name order."""
+    h = hashlib.sha256()
+    for name, t in sorted(tensors.items()):
+        t = t.detach().cpu().contiguous()
+        h.update(f"{name}:{t.dtype}:{tuple(t.shape)}".encode())
+        h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return h.hexdigest()
+
+
 def top_box(out: dict) -> tuple[torch.Tensor, torch.Tensor]:
     """Highest-scoring query of a decode output -> (boxes (B, 4) normalized cxcywh, scores (B,))."""
     logits = out["pred_logits"]
@@ -263,14 +273,10 @@ class Localizer(nn.Module):
         return [self.uav_encoder, self.sat_encoder, self.prompt_encoder, self.attn_init]
 
     def encoder_hash(self) -> str:
-        """sha256 over the image encoders' weights (names, dtypes, shapes, bytes): the feature cache key."""
-        h = hashlib.sha256()
-        for prefix, module in (("uav", self.uav_encoder), ("sat", self.sat_encoder)):
-            for name, t in sorted(module.state_dict().items()):
-                t = t.detach().cpu().contiguous()
-                h.update(f"{prefix}.{name}:{t.dtype}:{tuple(t.shape)}".encode())
-                h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
-        return h.hexdigest()
+        """sha256 over the image encoders' weights: the feature cache key."""
+        return weights_sha256({f"{prefix}.{name}": t for prefix, module in
+                               (("uav", self.uav_encoder), ("sat", self.sat_encoder))
+                               for name, t in module.state_dict().items()})
 
 
 DEFAULTS: dict = {

@@ -28,16 +28,20 @@ def is_multiview(model_or_config) -> bool:
     return architecture_of(model_or_config) == DEFAULT_ARCHITECTURE
 
 
+def _check_known(architecture: str) -> None:
+    if architecture not in architectures():
+        raise TypeError(f"unknown architecture {architecture!r} (choose from {', '.join(architectures())})")
+
+
 def accepted_settings(architecture: str) -> set[str]:
     """The builder settings ``architecture`` knows (its DEFAULTS keys plus ``architecture``)."""
+    _check_known(architecture)
     if architecture == DEFAULT_ARCHITECTURE:
         from activegeo.models.localizer import DEFAULTS
 
         return set(DEFAULTS)
     from activegeo.models.baselines import DEFAULTS
 
-    if architecture not in DEFAULTS:
-        raise TypeError(f"unknown architecture {architecture!r} (choose from {', '.join(architectures())})")
     return set(DEFAULTS[architecture]) | {"architecture"}
 
 
@@ -52,12 +56,11 @@ def build_model(**numbers):
     """``architecture`` (default mopt) + that builder's numbers -> model with ``.config``.
     TypeError for an unknown architecture or setting (callers turn it into a UserError)."""
     arch = numbers.pop("architecture", DEFAULT_ARCHITECTURE)
+    _check_known(arch)
     if arch == DEFAULT_ARCHITECTURE:
         from activegeo.models.localizer import build_localizer
 
         return build_localizer(**numbers)
-    from activegeo.models.baselines import BASELINES, build_baseline
+    from activegeo.models.baselines import build_baseline
 
-    if arch not in BASELINES:
-        raise TypeError(f"unknown architecture {arch!r} (choose from {', '.join(architectures())})")
     return build_baseline(arch, **numbers)

@@ -139,7 +139,7 @@ def _build_or_resume(cfg: LocalizerTrainConfig, train: GeoDataset, run: Path):
         # image sizes come from the data: prompts are normalized by them
         settings = {**cfg.model, **_image_sizes(train), "vocab_size": tok.vocab_size}
         if needs_anchors(settings) and "anchors" not in settings:
-            settings["anchors"] = kmeans_anchors(_sat_box_sizes(train), seed=cfg.seed)
+            settings["anchors"] = kmeans_anchors(_sat_box_sizes(train, settings["sat_px"]), seed=cfg.seed)
         try:
             loc = build_model(**settings)
         except TypeError as exc:  # an unknown --model setting
@@ -154,11 +154,10 @@ def _build_or_resume(cfg: LocalizerTrainConfig, train: GeoDataset, run: Path):
     return loc, tok, None
 
 
-def _sat_box_sizes(ds: GeoDataset) -> np.ndarray:
+def _sat_box_sizes(ds: GeoDataset, sat_px: int) -> np.ndarray:
     """(n, 2) normalized (w, h) of the training targets' satellite boxes (for anchor fitting)."""
-    side = float(ds.load_satellite(ds.scenes[0]).shape[1])
     boxes = np.array([t.sat_box for t in ds.targets], dtype=np.float64)
-    return (boxes[:, 2:] - boxes[:, :2]) / side
+    return (boxes[:, 2:] - boxes[:, :2]) / float(sat_px)
 
 
 def _image_sizes(ds: GeoDataset) -> dict:
