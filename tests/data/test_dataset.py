@@ -261,3 +261,15 @@ def test_target_view_dataset_samples_and_batches(tmp_path):
     assert batch["sat_box"][0].tolist() == target_line("s00000", 0)["sat_box"]
     assert batch["view_box"].shape == (4, 4) and batch["point"].tolist()[0] == [8.0, 8.0]
     assert batch["scene"] == ["s00000"] * 4 and batch["view_id"].tolist() == [1, 5, 7, 9]
+
+
+def test_target_view_dataset_image_cache_keeps_to_its_budget(tmp_path):
+    write_dataset(tmp_path)
+    ds = GeoDataset(tmp_path, "test")
+    view_bytes = UAV_PX * UAV_PX * 3
+    tv = TargetViewDataset(ds, cache_bytes=2 * view_bytes)
+    for view_id in (1, 3, 5):
+        np.testing.assert_array_equal(tv.view("s00000", view_id), ds.load_view("s00000", view_id))
+    assert tv._cached_bytes == 2 * view_bytes  # the third view did not fit
+    assert tv.view("s00000", 1) is tv.view("s00000", 1) and tv.view("s00000", 5) is not tv.view("s00000", 5)
+    np.testing.assert_array_equal(TargetViewDataset(ds).satellite("s00001"), ds.load_satellite("s00001"))

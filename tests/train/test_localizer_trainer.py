@@ -83,6 +83,19 @@ def test_multiview_freezes_encoders_and_attn_init(tiny_dataset, base_run, tmp_pa
     assert all(torch.equal(base[k], new[k]) for k in frozen)
     assert not all(torch.equal(base[k], new[k]) for k in base if k.startswith("attn_mv."))
     assert not all(torch.equal(base[k], new[k]) for k in base if k.startswith("decoder."))
+    assert not torch.equal(base["mv_gate"], new["mv_gate"])  # the gate opens
+
+
+def test_multiview_starts_attn_mv_as_a_copy_of_attn_init(tiny_dataset, base_run, tmp_path):
+    base = _weights(base_run)
+    for copy_init in (True, False):
+        mv = tmp_path / f"mv-{copy_init}"
+        train_localizer(_cfg(tiny_dataset, mv, "multiview", init=str(base_run), steps=1, lr=1e-12,
+                             mv_from_init=copy_init), progress=False)
+        new = _weights(mv)
+        source = "attn_init." if copy_init else "attn_mv."
+        for k in (k for k in base if k.startswith("attn_mv.")):
+            torch.testing.assert_close(new[k], base[source + k.removeprefix("attn_mv.")], rtol=0, atol=1e-9)
 
 
 def test_multiview_needs_init(tiny_dataset, tmp_path):

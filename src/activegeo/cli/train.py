@@ -33,6 +33,8 @@ def _add_localizer(sub) -> None:
     p.add_argument("--no-dihedral", action="store_true", help="switch dihedral augmentation off")
     p.add_argument("--reuse-init", action="store_true", help="ablation: reuse Attn_init for later views")
     p.add_argument("--no-pi", action="store_true", help="ablation: drop the Preserve-Improve loss")
+    p.add_argument("--mv-random-init", action="store_true",
+                   help="multiview: start Attn_mv untrained instead of as a copy of Attn_init")
     p.add_argument("--pi-weights", type=float, nargs=3, metavar=("W_S", "W_M", "W_R"))
     p.add_argument("--tau", type=float)
     p.add_argument("--every-step", action="store_true", help="ablation: supervise every step")
@@ -82,7 +84,7 @@ def _run_localizer(args: argparse.Namespace) -> int:
     cfg = LocalizerTrainConfig(
         data=args.data, out=args.out, stage=args.stage, init=args.init, seed=args.seed,
         aux_centre=not args.no_aux, dihedral=not args.no_dihedral, reuse_init=args.reuse_init,
-        use_pi=not args.no_pi, every_step=args.every_step, resume=args.resume, **settings)
+        use_pi=not args.no_pi, mv_from_init=not args.mv_random_init, every_step=args.every_step, resume=args.resume, **settings)
     try:
         run = train_localizer(cfg, progress=not args.no_progress)
     finally:

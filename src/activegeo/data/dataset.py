@@ -657,12 +657,15 @@ class TargetViewDataset(torch.utils.data.Dataset):
     * ``visibility`` float, ``scene`` str, ``target`` int, ``view_id`` int, ``text`` str.
     """
 
-    def __init__(self, ds: GeoDataset, min_visibility: float = 0.15, max_cached_satellites: int = 4096):
+    def __init__(self, ds: GeoDataset, min_visibility: float = 0.15, cache_bytes: int = 3 << 30):
         self.ds = ds
-        # each satellite serves every sample of its scene (~60 per scene in ``demo``), so the
-        # decoded uint8 images are kept: PNG decoding was a quarter of a training step
-        self._satellites: dict[str, np.ndarray] = {}
-        self.max_cached_satellites = max_cached_satellites
+        # decoded uint8 images are kept up to ``cache_bytes``: each satellite serves ~140
+        # samples of its scene in ``demo`` and each view several, and PNG decoding was a
+        # third of a stage-0 training step (the demo's ~110k views and 2k satellites need
+        # ~1.4 GB)
+        self._images: dict[tuple[str, int], np.ndarray] = {}
+        self.cache_bytes = cache_bytes
+        self._cached_bytes = 0
         self.samples: list[tuple[str, int, int]] = []
         for t in ds.targets:
             ok = ds.available_views(t.scene) & (t.visibility >= min_visibility)
@@ -672,25 +675,35 @@ class TargetViewDataset(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return len(self.samples)
 
-    def _satellite(self, scene: str) -> np.ndarray:
-        image = self._satellites.get(scene)
+    def _cached(self, scene: str, view_id: int) -> np.ndarray:
+        """Image ``view_id`` of ``scene`` (0 = the satellite), decoded once while the budget lasts."""
+        image = self._images.get((scene, view_id))
         if image is None:
-            image = self.ds.load_satellite(scene)
-            if len(self._satellites) < self.max_cached_satellites:
-                self._satellites[scene] = image
+            image = self.ds.load_satellite(scene) if view_id == 0 else self.ds.load_view(scene, view_id)
+            if self._cached_bytes + image.nbytes <= self.cache_bytes:
+                self._images[(scene, view_id)] = image
+                self._cached_bytes += image.nbytes
         return image
+
+    def satellite(self, scene: str) -> np.ndarray:
+        """(S, S, 3) uint8 satellite of ``scene`` (cached)."""
+        return self._cached(scene, 0)
+
+    def view(self, scene: str, view_id: int) -> np.ndarray:
+        """(U, U, 3) uint8 drone view ``view_id`` (1-based) of ``scene`` (cached)."""
+        return self._cached(scene, view_id)
 
     def __getitem__(self, i: int) -> dict:
         scene, target_id, view_id = self.samples[i]
         t = self.ds.target(scene, target_id)
-        view = self.ds.load_view(scene, view_id)
+        view = self.view(scene, view_id)
         box = t.views[view_id - 1]
         point = t.points[view_id - 1]
         if point is None:
             point = (box[0] * view.shape[1], box[1] * view.shape[0])
         return {
             "view": to_tensor(view),
-            "satellite": to_tensor(self._satellite(scene)),
+            "satellite": to_tensor(self.satellite(scene)),
             "sat_box": torch.as_tensor(t.sat_box, dtype=torch.float32),
             "view_box": torch.as_tensor(box, dtype=torch.float32),
             "point": torch.tensor(point, dtype=torch.float32),

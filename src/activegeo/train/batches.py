@@ -67,8 +67,8 @@ def single_view_batch(samples: TargetViewDataset, batch_size: int, seed: int, st
     for i in idx:
         scene, target_id, view_id = samples.samples[i]
         t = ds.target(scene, target_id)
-        view = ds.load_view(scene, view_id)
-        sat = ds.load_satellite(scene)
+        view = samples.view(scene, view_id)
+        sat = samples.satellite(scene)
         views.append(to_tensor(view))
         sats.append(to_tensor(sat))
         sat_h, sat_w = sat.shape[:2]

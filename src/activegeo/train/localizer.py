@@ -90,6 +90,9 @@ class LocalizerTrainConfig:
     """Supervise every step instead of first + final (ablation)."""
     reuse_init: bool = False
     """Reuse Attn_init for later views instead of Attn_mv (ablation; trains no Attn_mv)."""
+    mv_from_init: bool = True
+    """Stage multiview starts Attn_mv as a copy of the trained Attn_init (it already knows how
+    to read a view) instead of the base's untrained Attn_mv."""
     max_scenes: int | None = None
     """Multiview: train on at most this many training scenes (bounds the feature cache)."""
     model: dict = field(default_factory=dict)
@@ -151,6 +154,8 @@ def _build_or_resume(cfg: LocalizerTrainConfig, train: GeoDataset, run: Path):
     if not is_multiview(loc):
         raise UserError(f"--init holds a single-view {architecture_of(loc)!r} baseline; stage multiview "
                         "needs a MoPT run", cfg.init)
+    if cfg.mv_from_init:
+        loc.attn_mv.load_state_dict(loc.attn_init.state_dict())
     return loc, tok, None
 
 

@@ -1,0 +1,77 @@
+"""Does the multi-view localizer use a second view? Step-1 IoU against every candidate's.
+
+    python benchmarks/view_sensitivity.py --data data/demo --localizer runs/demo/runs/multiview \
+        [--split test] [--episodes 300] [--prompt P+B+L]
+
+For each episode the initial view is decoded, then every unseen available view is added
+in turn (the greedy oracle's lookahead, through the same engine) and its IoU recorded.  A
+localizer that ignores new views moves no box, and then no view policy, oracle included,
+has anything to win.  Prints the mean step-1 IoU, the mean over candidates, the mean of the
+best candidate (one oracle step), how much one view moves the IoU, and the shares of
+episodes where the best view gains more than the oracle's threshold (0.015) and than 0.10.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import torch
+
+from activegeo.data.dataset import GeoDataset
+from activegeo.eval.run import episode_specs, prompt_batch, subsample
+from activegeo.models.feature_cache import FeatureCache
+from activegeo.rollout.engine import STOP, run_episodes
+from activegeo.train.localizer import load_trained_localizer
+
+
+class LookaheadRecorder:
+    """A privileged policy that scores every candidate view once, records it, and stops."""
+
+    privileged = True
+
+    def __init__(self):
+        self.first: list[np.ndarray] = []
+        self.candidates: list[np.ndarray] = []
+
+    def decide(self, ctx):
+        rows, M = len(ctx.step), ctx.observed.shape[1]
+        views = torch.arange(1, M + 1, device=ctx.observed.device).expand(rows, M)
+        self.first.append(ctx.privileged.ious.cpu().numpy())
+        self.candidates.append(ctx.privileged.lookahead(views, ctx.available & ~ctx.observed).cpu().numpy())
+        return torch.full((rows,), STOP, dtype=torch.long)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--localizer", required=True, help="a multiview (or base) localizer run")
+    ap.add_argument("--split", default="test")
+    ap.add_argument("--prompt", default="P+B+L")
+    ap.add_argument("--episodes", type=int, default=300)
+    ap.add_argument("--threads", type=int, default=2)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+
+    loc, tok, _ = load_trained_localizer(args.localizer)
+    ds = GeoDataset(args.data, args.split)
+    eps = subsample(ds.episodes, args.episodes, seed=0)
+    recorder = LookaheadRecorder()
+    sat_px = int(ds.load_satellite(eps[0].scene).shape[1])
+    run_episodes(loc, FeatureCache(loc, ds, "cpu"), episode_specs(ds, eps),
+                 prompt_batch(ds, eps, tok, args.prompt), recorder, sat_px)
+    u1 = np.concatenate(recorder.first)
+    cand = np.concatenate(recorder.candidates)
+    gain = cand - u1[:, None]
+    best_gain = np.nanmax(gain, axis=1)
+    moved = np.abs(gain[~np.isnan(gain)])
+    print(f"{args.localizer} on {args.split} ({len(u1)} episodes, prompt {args.prompt})")
+    print(f"  step-1 mIoU {u1.mean():.3f} | after one more view: mean over candidates {np.nanmean(cand):.3f}, "
+          f"best candidate {np.nanmax(cand, axis=1).mean():.3f}")
+    print(f"  |IoU change| per candidate: mean {moved.mean():.4f}, share < 0.005 {np.mean(moved < 0.005):.3f}")
+    print(f"  episodes whose best view gains > 0.015: {np.mean(best_gain > 0.015):.3f}, "
+          f"> 0.10: {np.mean(best_gain > 0.10):.3f}")
+
+
+if __name__ == "__main__":
+    main()
