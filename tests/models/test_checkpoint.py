@@ -10,7 +10,6 @@ from activegeo.models.checkpoint import (
     save_checkpoint,
     save_localizer,
 )
-from activegeo.models.localizer import build_localizer
 from activegeo.models.tokenizer import WordTokenizer
 from activegeo.utils.errors import UserError
 
@@ -36,17 +35,6 @@ def test_round_trip(tmp_path):
     for k in ("pred_logits", "pred_boxes", "sat_attn"):
         assert torch.equal(a[k], b[k])
     assert not list(tmp_path.glob("ck/.*"))  # no temp files left
-
-
-def test_checkpoint_from_before_the_gate_loads_ungated(tmp_path):
-    loc = build_localizer(**{**tiny_localizer().config, "mv_gate": False})
-    save_localizer(tmp_path / "ck", loc)
-    cfg_path = tmp_path / "ck" / "config.json"
-    meta = json.loads(cfg_path.read_text())
-    del meta["config"]["mv_gate"]
-    cfg_path.write_text(json.dumps(meta))
-    loaded, _, _ = load_localizer(tmp_path / "ck")
-    assert loaded.mv_gate is None and loaded.config["mv_gate"] is False
 
 
 def test_truncated_weights_rejected(tmp_path):

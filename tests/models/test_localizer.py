@@ -1,9 +1,8 @@
 import copy
-import math
 
 import torch
 
-from activegeo.models.localizer import build_localizer, masked_mean, top_box
+from activegeo.models.localizer import masked_mean, top_box
 
 from .helpers import random_prompt, tiny_localizer
 
@@ -46,7 +45,6 @@ def test_step_one_depends_only_on_attn_init():
     with torch.no_grad():
         for p in multi.attn_mv.parameters():
             p.add_(torch.randn_like(p))
-        multi.mv_gate.fill_(1.0)
     sat, views = _inputs(base)
     prompt = random_prompt(3)
     mask = torch.ones(3, 3, dtype=torch.bool)
@@ -67,22 +65,8 @@ def test_reuse_ablation_updates_with_attn_init():
     q1 = loc.init_query(tokens, pad, views[:, 0])
     loc.reuse_init_for_mv = True
     assert torch.equal(loc.update_query(q1, pad, views[:, 1]), loc.attn_init(q1, views[:, 1]).masked_fill(pad[..., None], 0))
-
-def test_gated_update_starts_as_the_identity():
-    """Q_t = Q_{t-1} + tanh(g) * (Attn_mv(Q_{t-1}, F_t) - Q_{t-1}); g = 0 when built."""
-    loc = tiny_localizer()
-    sat, views = _inputs(loc)
-    tokens, pad = loc.encode_prompt(random_prompt(3))
-    q1 = loc.init_query(tokens, pad, views[:, 0])
-    assert torch.equal(loc.update_query(q1, pad, views[:, 1]), q1)
-    with torch.no_grad():
-        loc.mv_gate.fill_(0.5)
-    mixed = q1 + math.tanh(0.5) * (loc.attn_mv(q1, views[:, 1]) - q1)
-    torch.testing.assert_close(loc.update_query(q1, pad, views[:, 1]), mixed.masked_fill(pad[..., None], 0))
-    ungated = build_localizer(**{**loc.config, "mv_gate": False})
-    assert ungated.mv_gate is None
-    torch.testing.assert_close(ungated.update_query(q1, pad, views[:, 1]),
-                               ungated.attn_mv(q1, views[:, 1]).masked_fill(pad[..., None], 0))
+    loc.reuse_init_for_mv = False
+    assert torch.equal(loc.update_query(q1, pad, views[:, 1]), loc.attn_mv(q1, views[:, 1]).masked_fill(pad[..., None], 0))
 
 
 def test_padded_steps_repeat_last_real_output():

@@ -83,7 +83,6 @@ def test_multiview_freezes_encoders_and_attn_init(tiny_dataset, base_run, tmp_pa
     assert all(torch.equal(base[k], new[k]) for k in frozen)
     assert not all(torch.equal(base[k], new[k]) for k in base if k.startswith("attn_mv."))
     assert not all(torch.equal(base[k], new[k]) for k in base if k.startswith("decoder."))
-    assert not torch.equal(base["mv_gate"], new["mv_gate"])  # the gate opens
 
 
 def test_multiview_starts_attn_mv_as_a_copy_of_attn_init(tiny_dataset, base_run, tmp_path):

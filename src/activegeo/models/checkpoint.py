@@ -110,11 +110,8 @@ def load_localizer(directory: str | Path, device="cpu", **overrides):
     if bad:
         raise UserError(f"cannot override architecture settings {sorted(bad)} when loading", directory)
     meta, state, tokenizer = read_checkpoint(directory, LOCALIZER_KIND)
-    config = dict(meta["config"])
-    if config.get("architecture", "mopt") == "mopt":
-        config.setdefault("mv_gate", False)  # saved before Attn_mv had its gate
     try:
-        loc = build_model(**{**config, **overrides})
+        loc = build_model(**{**meta["config"], **overrides})
     except TypeError as exc:
         raise UserError(f"checkpoint config does not describe a localizer ({exc})", Path(directory) / CONFIG) from None
     load_state_strict(loc, state, Path(directory) / WEIGHTS)

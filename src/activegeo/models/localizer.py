@@ -149,7 +149,6 @@ class Localizer(nn.Module):
         decoder_layers: int,
         sat_grid: tuple[int, int],
         reuse_init_for_mv: bool = False,
-        mv_gate: bool = True,
     ):
         super().__init__()
         self.uav_encoder, self.sat_encoder, self.prompt_encoder = uav_encoder, sat_encoder, prompt_encoder
@@ -157,9 +156,6 @@ class Localizer(nn.Module):
         self.reuse_init_for_mv = reuse_init_for_mv
         self.attn_init = CrossBlock(d, heads, ffn)
         self.attn_mv = CrossBlock(d, heads, ffn)
-        # Q_t = Q_{t-1} + tanh(g) * (Attn_mv(Q_{t-1}, F_t) - Q_{t-1}), g zero at start: a new
-        # view first leaves the state as it was, and stage 1 learns how far to move it
-        self.mv_gate = nn.Parameter(torch.zeros(d)) if mv_gate else None
         self.attn_sat = CrossBlock(d, heads, ffn)
         self.heat_q, self.heat_s = nn.Linear(d, d), nn.Linear(d, d)
         self.query_embed = nn.Parameter(torch.randn(num_queries, d) * 0.1)
@@ -195,12 +191,8 @@ class Localizer(nn.Module):
 
     def update_query(self, q, prompt_pad, view_tokens) -> torch.Tensor:
         """Attn_mv (Attn_init in the reuse ablation): Q_{t-1} (B, P, d) + view (B, N, d) -> Q_t."""
-        if self.reuse_init_for_mv:
-            return self.attn_init(q, view_tokens).masked_fill(prompt_pad[..., None], 0.0)
-        new = self.attn_mv(q, view_tokens)
-        if self.mv_gate is not None:
-            new = q + torch.tanh(self.mv_gate) * (new - q)
-        return new.masked_fill(prompt_pad[..., None], 0.0)
+        block = self.attn_init if self.reuse_init_for_mv else self.attn_mv
+        return block(q, view_tokens).masked_fill(prompt_pad[..., None], 0.0)
 
     # --- prediction ------------------------------------------------------------------
     def decode(self, q, prompt_pad, sat_tokens, sat_index=None) -> dict:
@@ -308,7 +300,6 @@ DEFAULTS: dict = {
     "clip_path": None,
     "freeze_pretrained": True,
     "reuse_init_for_mv": False,
-    "mv_gate": True,
 }
 
 
@@ -330,7 +321,6 @@ def build_localizer(**numbers) -> Localizer:
     prompt = PromptEncoder(d, build_text_encoder(cfg["text_backbone"], d, **kw), cfg["fourier_freqs"])
     loc = Localizer(uav, sat, prompt, d=d, heads=cfg["heads"], ffn=cfg["ffn"],
                     num_queries=cfg["num_queries"], decoder_layers=cfg["decoder_layers"],
-                    sat_grid=sat.grid(cfg["sat_px"]), reuse_init_for_mv=cfg["reuse_init_for_mv"],
-                    mv_gate=cfg["mv_gate"])
+                    sat_grid=sat.grid(cfg["sat_px"]), reuse_init_for_mv=cfg["reuse_init_for_mv"])
     loc.config = cfg
     return loc
