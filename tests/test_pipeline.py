@@ -76,3 +76,19 @@ def test_reproduce_aux_table_trains_a_base_without_the_auxiliary(demo_dir):
     assert cfg["aux_centre"] is False
     with_aux = json.loads((demo_dir / "runs" / "base" / "train_config.json").read_text())
     assert with_aux["aux_centre"] is True and with_aux["steps"] == cfg["steps"]
+
+
+def test_reproduce_agent_table_has_every_policy_on_both_splits(demo_dir):
+    assert main(["reproduce", "--table", "agent", "--preset", "tiny", "--out", str(demo_dir), "--no-progress"]) == 0
+    rows = json.loads((demo_dir / "tables" / "agent.json").read_text())["rows"]
+    assert [r["split"] for r in rows] == ["test"] * 12 + ["zeroshot"] * 12
+    assert {r["prompt"] for r in rows[:12]} == {"P+B+L"} and {r["prompt"] for r in rows[12:]} == {"P+B"}
+    by_label = {r["label"]: r for r in rows[:12]}
+    assert by_label["passive (MoPT base, 1 view)"]["avg_views"] == 1.0
+    assert by_label["multi-view localizer, 1 view"]["avg_views"] == 1.0
+    assert by_label["fixed 3 views"]["avg_views"] == 3.0 and by_label["fixed 4 views"]["avg_views"] == 4.0
+    assert {"best fixed order (chosen on train)", "SFT", "SFT+GRPO (λ=0.0)", "SFT+GRPO (λ=0.1)",
+            "greedy oracle (uses GT)"} <= set(by_label)
+    for lam in (0.0, 0.01, 0.1):
+        cfg = json.loads((demo_dir / "runs" / f"grpo-lam{lam}" / "train_config.json").read_text())
+        assert cfg["lam"] == lam

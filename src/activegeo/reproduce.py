@@ -313,6 +313,38 @@ class Tables:
                 "ours (cross-entropy of the satellite-cell logits against the target centre's cell).")
         return "\n".join(lines) + "\n\n" + note, rows
 
+    def agent(self):
+        """Ours (issue 4): every policy on test (P+B+L) and zero-shot (P+B), one table."""
+        self.core()
+        ws = self.ws
+        lams = (0.0, DEMO_LAMBDA, 0.1)
+        for lam in lams:
+            ws.grpo(f"grpo-lam{lam}", "sft", "multiview", lam=lam)
+        lines = ["| split | prompt | method | mIoU | Acc@.25 | Acc@.50 | Avg. Views |", "|---|---|---|---|---|---|---|"]
+        rows = []
+        for split, prompt in (("test", "P+B+L"), ("zeroshot", "P+B")):
+            tag = f"{split}-{prompt.replace('+', '')}"
+            # (evaluation name, localizer, policy, k, label); names shared with the demo and 2a
+            plan = [(f"{tag}-passive", "base", "passive", 1, "passive (MoPT base, 1 view)"),
+                    (f"{tag}-multiview-fixed1", "multiview", "fixed-k", 1, "multi-view localizer, 1 view"),
+                    (f"{tag}-fixed2", "multiview", "fixed-k", 2, "fixed 2 views"),
+                    (f"{tag}-multiview-fixed3", "multiview", "fixed-k", 3, "fixed 3 views"),
+                    (f"{tag}-multiview-fixed4", "multiview", "fixed-k", 4, "fixed 4 views"),
+                    (f"{tag}-random", "multiview", "fixed-k", "random", "random 1-4 views"),
+                    (f"{tag}-best-order", "multiview", "best-order", 2, "best fixed order (chosen on train)"),
+                    (f"{tag}-sft", "multiview", "sft", 2, "SFT")]
+            plan += [(f"{tag}-grpo-lam{lam}", "multiview", f"grpo-lam{lam}", 2, f"SFT+GRPO (λ={lam})") for lam in lams]
+            plan.append((f"{tag}-oracle", "multiview", "oracle", 2, "greedy oracle (uses GT)"))
+            for name, loc, policy, k, label in plan:
+                r = {**ws.evaluate(name, loc, policy, split, prompt, k=k, label=label), "label": label}
+                lines.append(f"| {split} | {prompt} | {label} | {r['miou']:.3f} | {r['acc25']:.3f} | "
+                             f"{r['acc50']:.3f} | {r['avg_views']:.2f} |")
+                rows.append(r)
+        note = ("Not a paper table: Tables 2(b) and 3(b) with every reference policy beside them. The "
+                "multi-view localizer's own 1-view row separates what stage 1's extra decoder training "
+                "gives from what extra views give.")
+        return "\n".join(lines) + "\n\n" + note, rows
+
     def delta_rho(self):
         self.core()
         ws = self.ws
@@ -339,6 +371,7 @@ TABLES: dict[str, tuple[str, Callable[[Tables], tuple[str, list]]]] = {
     "history": ("Appendix: observation-history embedding on / off", Tables.history),
     "delta-rho": ("Appendix: Δρ fallback reward on / off", Tables.delta_rho),
     "aux": ("Ours: the target-centre auxiliary on / off (single-view base)", Tables.aux),
+    "agent": ("Ours: every policy, test and zero-shot", Tables.agent),
 }
 
 

@@ -18,7 +18,8 @@ def register(subparsers) -> None:
         "SFT, GRPO) take about 30 minutes once; then 1b/1c/2b/view-distribution take a few "
         "minutes of evaluation, 1a about 45 minutes (4 passive baselines, 7-20 minutes each), "
         "2a/3a/supervision/3b/history/delta-rho about 10-20 minutes (1-2 extra runs each), "
-        "oracle-threshold about 5 minutes, aux about 15 minutes (1 extra base run), pi-weights "
+        "oracle-threshold about 5 minutes, aux about 20 minutes (1 extra base run), agent about "
+        "10 minutes (2 extra GRPO runs and 16 evaluations), pi-weights "
         "about an hour (9 extra multi-view runs). "
         f"Tables: {listing}.",
     )
