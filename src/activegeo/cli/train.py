@@ -16,7 +16,7 @@ def _add_localizer(sub) -> None:
         "localizer",
         help="train the single-view MoPT base or the multi-view ActiveMoPT localizer",
         description="Train a localizer. Runs as plain python or under torchrun (DDP). "
-        "The demo schedules take about 12 (single) and 6 (multiview) minutes on 2 CPU cores.",
+        "The demo schedules take about 16 (single) and 4 (multiview) minutes on 2 CPU cores.",
     )
     p.add_argument("--data", required=True, help="dataset root (SPEC §3 layout)")
     p.add_argument("--out", required=True, help="run folder")
