@@ -228,3 +228,13 @@ def test_select_spreads_over_targets():
     improved, failed = select(items, 3)
     assert [i.episode.episode for i in improved] == [0, 3, 1]  # target 1 before a 2nd of target 0
     assert [i.episode.episode for i in failed] == [5, 3, 4]  # lowest final IoU, longer first on ties
+
+
+def test_label_offsets_stack_close_points_and_leave_lone_ones():
+    from activegeo.report.figures import label_offsets
+
+    # two points in one column (x 10 px apart) and one far to the right, heights 20 px
+    anchors = np.array([[100.0, 105.0], [110.0, 100.0], [400.0, 100.0]])
+    offsets = label_offsets(anchors, np.array([20.0, 20.0, 20.0]), pad_px=4.0)
+    # the lower point's label starts 4 px above it (104 .. 124); the upper one starts at 124
+    np.testing.assert_allclose(offsets, [124.0 - 105.0, 4.0, 4.0])

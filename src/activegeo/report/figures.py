@@ -56,7 +56,8 @@ def point_text(e: Evaluation) -> str:
 def accuracy_vs_views(evals: Sequence[Evaluation], path: Path) -> Path:
     """Two panels (mIoU, Acc@.50) over Avg. Views for the evaluations of one split; colour =
     prompt setting, marker = policy kind; GRPO runs (metrics ``lam``) of a prompt joined in
-    order of lambda.  Points that coincide share one label (names stacked)."""
+    order of lambda.  Points that coincide share one label (names stacked); labels of nearby
+    points are pushed apart, with a leader line (see :func:`label_offsets`)."""
     fig, axes = _figure(ACCURACY_SIZE, ncols=2)
     groups = list(dict.fromkeys(e.group for e in evals))
     colours = {g: plt.cm.tab10(i % 10) for i, g in enumerate(groups)}
@@ -73,8 +74,6 @@ def accuracy_vs_views(evals: Sequence[Evaluation], path: Path) -> Path:
             if len(grpo) > 1:
                 ax.plot([e.metrics["avg_views"] for e in grpo], [e.metrics[key] for e in grpo],
                         color=colours[g], linewidth=1.2, zorder=2)
-        for xy, names in labels.items():
-            ax.annotate("\n".join(names), xy, xytext=(4, 4), textcoords="offset points", fontsize=7)
         ax.set_xlabel("Avg. Views (initial view included)")
         ax.set_ylabel(name)
         ax.set_title(f"{evals[0].split}: {name} vs views")
@@ -82,6 +81,7 @@ def accuracy_vs_views(evals: Sequence[Evaluation], path: Path) -> Path:
         ax.margins(x=0.15)
         top = max(0.1, 1.2 * max(float(e.metrics[key]) for e in evals))
         ax.set_ylim(-0.04 * top, top)  # a little room below 0 so markers at 0 show whole
+        _label_points(ax, labels)
     handles = [plt.Line2D([], [], color=colours[g], marker="o", linestyle="", label=f"prompt {g[1]}")
                for g in groups]
     handles += [plt.Line2D([], [], color="grey", marker=m, linestyle="", label=k)
@@ -89,6 +89,46 @@ def accuracy_vs_views(evals: Sequence[Evaluation], path: Path) -> Path:
     axes[1].legend(handles=handles, fontsize=7, loc="center left", bbox_to_anchor=(1.02, 0.5))
     fig.subplots_adjust(left=0.06, right=0.85, bottom=0.13, top=0.91, wspace=0.22)
     return save_figure(fig, path)
+
+
+LABEL_FONT = 7  # points
+LABEL_COLUMN_PX = 70  # labels of points closer than this horizontally stack in one column
+
+
+def label_offsets(anchors_px: np.ndarray, heights_px: np.ndarray, pad_px: float = 4.0) -> np.ndarray:
+    """Vertical offsets (px) that keep stacked labels apart: anchors (n, 2) display px of the
+    points, heights (n,) px of their labels.  Points whose x lie within ``LABEL_COLUMN_PX`` of
+    each other form a column; in a column, from the lowest point up, each label starts at its
+    point + ``pad_px`` or just above the label below it, whichever is higher."""
+    offsets = np.zeros(len(anchors_px))
+    order = np.lexsort((anchors_px[:, 1], anchors_px[:, 0]))
+    columns: list[list[int]] = []
+    for i in order:
+        if columns and anchors_px[i, 0] - anchors_px[columns[-1][0], 0] <= LABEL_COLUMN_PX:
+            columns[-1].append(int(i))
+        else:
+            columns.append([int(i)])
+    for column in columns:
+        top = -np.inf
+        for i in sorted(column, key=lambda j: anchors_px[j, 1]):
+            start = max(anchors_px[i, 1] + pad_px, top)
+            offsets[i] = start - anchors_px[i, 1]
+            top = start + heights_px[i]
+    return offsets
+
+
+def _label_points(ax, labels: dict[tuple[float, float], list[str]]) -> None:
+    """Annotate each point with its names, pushed up (with a leader line) where labels would overlap."""
+    if not labels:
+        return
+    items = list(labels.items())
+    to_px = ax.figure.dpi / 72.0
+    anchors = ax.transData.transform(np.array([xy for xy, _ in items], dtype=float))
+    heights = np.array([len(names) * LABEL_FONT * 1.25 * to_px for _, names in items])
+    for (xy, names), dy in zip(items, label_offsets(anchors, heights), strict=True):
+        arrow = {"arrowstyle": "-", "linewidth": 0.5, "color": "grey"} if dy > 4.5 else None  # pushed up: point at the dot
+        ax.annotate("\n".join(names), xy, xytext=(4, dy / to_px), textcoords="offset points",
+                    fontsize=LABEL_FONT, va="bottom", arrowprops=arrow)
 
 
 def ring_layout(grid: ViewpointGrid) -> np.ndarray:
