@@ -314,7 +314,8 @@ class Tables:
         return "\n".join(lines) + "\n\n" + note, rows
 
     def agent(self):
-        """Ours (issue 4): every policy on test (P+B+L) and zero-shot (P+B), one table."""
+        """Ours: every policy on test (P+B+L) and zero-shot (P+B) in one table, with the
+        multi-view localizer's own 1-view row."""
         self.core()
         ws = self.ws
         lams = (0.0, DEMO_LAMBDA, 0.1)

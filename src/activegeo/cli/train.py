@@ -84,7 +84,8 @@ def _run_localizer(args: argparse.Namespace) -> int:
     cfg = LocalizerTrainConfig(
         data=args.data, out=args.out, stage=args.stage, init=args.init, seed=args.seed,
         aux_centre=not args.no_aux, dihedral=not args.no_dihedral, reuse_init=args.reuse_init,
-        use_pi=not args.no_pi, mv_from_init=not args.mv_random_init, every_step=args.every_step, resume=args.resume, **settings)
+        use_pi=not args.no_pi, mv_from_init=not args.mv_random_init, every_step=args.every_step,
+        resume=args.resume, **settings)
     try:
         run = train_localizer(cfg, progress=not args.no_progress)
     finally:

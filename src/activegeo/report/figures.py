@@ -126,7 +126,8 @@ def _label_points(ax, labels: dict[tuple[float, float], list[str]]) -> None:
     anchors = ax.transData.transform(np.array([xy for xy, _ in items], dtype=float))
     heights = np.array([len(names) * LABEL_FONT * 1.25 * to_px for _, names in items])
     for (xy, names), dy in zip(items, label_offsets(anchors, heights), strict=True):
-        arrow = {"arrowstyle": "-", "linewidth": 0.5, "color": "grey"} if dy > 4.5 else None  # pushed up: point at the dot
+        pushed = dy > 4.5  # above its own pad: a leader line ties the label to its point
+        arrow = {"arrowstyle": "-", "linewidth": 0.5, "color": "grey"} if pushed else None
         ax.annotate("\n".join(names), xy, xytext=(4, dy / to_px), textcoords="offset points",
                     fontsize=LABEL_FONT, va="bottom", arrowprops=arrow)
 
