@@ -4,7 +4,7 @@
         [--split test] [--episodes 300] [--prompt P+B+L]
 
 For each episode the initial view is decoded, then every unseen available view is added
-in turn (the greedy oracle's lookahead, through the same engine) and its IoU recorded.  A
+in turn (the greedy oracle's lookahead, through the evaluation's engine and episode subset) and its IoU recorded.  A
 localizer that ignores new views moves no box, and then no view policy, oracle included,
 has anything to win.  Prints the mean step-1 IoU, the mean over candidates, the mean of the
 best candidate (one oracle step), how much one view moves the IoU, and the shares of
@@ -19,9 +19,8 @@ import numpy as np
 import torch
 
 from activegeo.data.dataset import GeoDataset
-from activegeo.eval.run import episode_specs, prompt_batch, subsample
-from activegeo.models.feature_cache import FeatureCache
-from activegeo.rollout.engine import STOP, run_episodes
+from activegeo.eval.run import evaluate
+from activegeo.rollout.engine import STOP
 from activegeo.train.localizer import load_trained_localizer
 
 
@@ -54,12 +53,8 @@ def main() -> None:
     torch.set_num_threads(args.threads)
 
     loc, tok, _ = load_trained_localizer(args.localizer)
-    ds = GeoDataset(args.data, args.split)
-    eps = subsample(ds.episodes, args.episodes, seed=0)
     recorder = LookaheadRecorder()
-    sat_px = int(ds.load_satellite(eps[0].scene).shape[1])
-    run_episodes(loc, FeatureCache(loc, ds, "cpu"), episode_specs(ds, eps),
-                 prompt_batch(ds, eps, tok, args.prompt), recorder, sat_px)
+    evaluate(loc, tok, GeoDataset(args.data, args.split), recorder, args.prompt, max_episodes=args.episodes)
     u1 = np.concatenate(recorder.first)
     cand = np.concatenate(recorder.candidates)
     gain = cand - u1[:, None]

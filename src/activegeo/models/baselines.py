@@ -50,7 +50,7 @@ from torch import nn
 
 from activegeo.geometry.boxes import cxcywh_to_xyxy, giou, pairwise_iou
 from activegeo.models.backbones import SmallCNN
-from activegeo.models.localizer import CrossBlock, top_box, weights_sha256
+from activegeo.models.localizer import CrossBlock, select_rows, top_box, weights_sha256
 from activegeo.models.prompt_encoder import PromptBatch, fourier_features
 from activegeo.utils.errors import UserError
 
@@ -225,11 +225,6 @@ class ClickFusedCNN(nn.Module):
         return self.cnn(self.fuse(torch.cat([images, click], dim=1)))
 
 
-def _satellite_rows(sat_tokens: torch.Tensor, sat_index: torch.Tensor | None) -> torch.Tensor:
-    """The engine's (S, Ns, d) distinct satellites + (B,) row -> satellite index -> (B, Ns, d)."""
-    return sat_tokens if sat_index is None else sat_tokens[sat_index]
-
-
 def _tokens_to_map(tokens: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
     """(B, h*w, c) row-major -> (B, c, h, w)."""
     return tokens.transpose(1, 2).reshape(tokens.shape[0], tokens.shape[2], *grid)
@@ -333,7 +328,7 @@ class DetGeoStyle(_AnchorBaseline):
     def decode(self, q, prompt_pad, sat_tokens, sat_index=None) -> dict:
         """Cosine similarity of Q's mean with every satellite cell, min-max normalized per
         sample, re-weights the satellite features; anchor head on the satellite grid."""
-        sat_tokens = _satellite_rows(sat_tokens, sat_index)
+        sat_tokens = select_rows(sat_tokens, sat_index)
         desc = F.normalize(q.mean(1), dim=-1)
         sim = (F.normalize(sat_tokens, dim=-1) @ desc[..., None])[..., 0]  # (B, Ns), broadcasts
         lo, hi = sim.amin(1, keepdim=True), sim.amax(1, keepdim=True)
@@ -394,7 +389,7 @@ class ReCOTStyle(_SingleViewBaseline):
         """m recurrent steps over the satellite; ``step_boxes`` (B, m, 4), ``pred_boxes`` the
         last (B, 1, 4), ``pred_logits`` zeros (B, 1), ``sat_attn`` (B, Ns) = scaled dot products
         of the last pooled tokens with the satellite tokens (a diagnostic, not trained)."""
-        sat_tokens = _satellite_rows(sat_tokens, sat_index)
+        sat_tokens = select_rows(sat_tokens, sat_index)
         steps = []
         for _ in range(self.recurrent_steps):
             q = self.step_block(q, sat_tokens)
@@ -456,7 +451,7 @@ class TROGeoStyle(_AnchorBaseline):
         """Query tokens read the satellite, then satellite tokens read those; refinement; anchor
         head on the 2x grid (``anchor_raw`` is (B, 2gh, 2gw, A, 5)); ``sat_attn`` is max-pooled
         back to the token grid."""
-        sat_tokens = _satellite_rows(sat_tokens, sat_index)
+        sat_tokens = select_rows(sat_tokens, sat_index)
         q = self.query_to_sat(q, sat_tokens)
         sat = self.sat_to_query(sat_tokens.expand(q.shape[0], -1, -1), q)
         fmap = _tokens_to_map(sat, self.sat_grid)

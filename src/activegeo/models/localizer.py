@@ -27,6 +27,12 @@ from activegeo.models.backbones import build_image_encoder, build_text_encoder
 from activegeo.models.prompt_encoder import PromptBatch, PromptEncoder
 
 
+def select_rows(x: torch.Tensor, index: torch.Tensor | None) -> torch.Tensor:
+    """x (S, ...) of S distinct rows and index (B,) long -> (B, ...) rows ``x[index]``; ``x``
+    itself when ``index`` is None (already one row per batch entry)."""
+    return x if index is None else x[index]
+
+
 class Attention(nn.Module):
     """Multi-head attention; ``kv`` (Bk, Lk, d) may have Bk = 1 (broadcast, projected once),
     ``key_pad`` (B, Lk) True = ignore.
@@ -53,8 +59,7 @@ class Attention(nn.Module):
         h, dh = self.heads, x.shape[-1] // self.heads
         q = self._split(self.q(x)) / math.sqrt(dh)  # (B, h, Lq, dh)
         k, v = self._split(self.k(kv)), self._split(self.v(kv))  # (Bk, h, Lk, dh)
-        if kv_index is not None:
-            k, v = k[kv_index], v[kv_index]
+        k, v = select_rows(k, kv_index), select_rows(v, kv_index)
         shared = k.shape[0] == 1 and q.shape[0] > 1
         # one shared kv: einsum folds the batch into the rows instead of copying kv B times
         logits = torch.einsum("bhqd,hkd->bhqk", q, k[0]) if shared else q @ k.transpose(-1, -2)
@@ -204,19 +209,15 @@ class Localizer(nn.Module):
         and row b reads satellite ``sat_index[b]``: every satellite-side projection then runs
         once per satellite, not once per row (episodes of one scene share it)."""
         b, scale = q.shape[0], 1.0 / math.sqrt(self.d)
-
-        def per_row(x):  # a projection of the satellites -> one per row
-            return x if sat_index is None else x[sat_index]
-
         qs = self.attn_sat(q, sat_tokens, kv_index=sat_index).masked_fill(prompt_pad[..., None], 0.0)
         pooled = self.heat_q(masked_mean(qs, prompt_pad))
         # matmul broadcasts a batch-1 satellite over the queries' batch
-        sat_attn = (per_row(self.heat_s(sat_tokens)) @ pooled[..., None])[..., 0] * scale
+        sat_attn = (select_rows(self.heat_s(sat_tokens), sat_index) @ pooled[..., None])[..., 0] * scale
         heat = torch.log1p(torch.softmax(sat_attn, dim=1) * sat_attn.shape[1])
         h = self.query_embed.expand(b, -1, -1)
         for layer in self.decoder:
             h = layer(h, qs, prompt_pad, sat_tokens, heat, sat_index)
-        ref_logits = self.ref_q(h) @ per_row(self.ref_s(sat_tokens)).transpose(1, 2) * scale
+        ref_logits = self.ref_q(h) @ select_rows(self.ref_s(sat_tokens), sat_index).transpose(1, 2) * scale
         ref = torch.softmax(ref_logits + sat_attn[:, None, :], dim=-1) @ self.cell_centres
         delta = self.box_head(h)
         centre = torch.sigmoid(torch.logit(ref.clamp(1e-4, 1 - 1e-4)) + delta[..., :2])
