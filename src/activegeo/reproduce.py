@@ -321,7 +321,8 @@ class Tables:
         lams = (0.0, DEMO_LAMBDA, 0.1)
         for lam in lams:
             ws.grpo(f"grpo-lam{lam}", "sft", "multiview", lam=lam)
-        lines = ["| split | prompt | method | mIoU | Acc@.25 | Acc@.50 | Avg. Views |", "|---|---|---|---|---|---|---|"]
+        lines = ["| split | prompt | method | mIoU | Acc@.25 | Acc@.50 | Avg. Views | Avg. flown (°) |",
+                 "|---|---|---|---|---|---|---|---|"]
         rows = []
         for split, prompt in (("test", "P+B+L"), ("zeroshot", "P+B")):
             tag = f"{split}-{prompt.replace('+', '')}"
@@ -338,12 +339,14 @@ class Tables:
             plan.append((f"{tag}-oracle", "multiview", "oracle", 2, "greedy oracle (uses GT)"))
             for name, loc, policy, k, label in plan:
                 r = {**ws.evaluate(name, loc, policy, split, prompt, k=k, label=label), "label": label}
+                flown = _fmt(r.get("avg_flown_deg"), 1)
                 lines.append(f"| {split} | {prompt} | {label} | {r['miou']:.3f} | {r['acc25']:.3f} | "
-                             f"{r['acc50']:.3f} | {r['avg_views']:.2f} |")
+                             f"{r['acc50']:.3f} | {r['avg_views']:.2f} | {flown} |")
                 rows.append(r)
         note = ("Not a paper table: Tables 2(b) and 3(b) with every reference policy beside them. The "
                 "multi-view localizer's own 1-view row separates what stage 1's extra decoder training "
-                "gives from what extra views give.")
+                "gives from what extra views give. Avg. flown: degrees flown around the scene centre "
+                "per episode, what GRPO's movement cost (--lam-move) charges.")
         return "\n".join(lines) + "\n\n" + note, rows
 
     def delta_rho(self):

@@ -1,6 +1,7 @@
 import pytest
 
-from activegeo.eval.metrics import summarize, view_histograms
+from activegeo.eval.metrics import degrees_flown, summarize, view_histograms
+from activegeo.geometry.viewpoints import ViewpointGrid
 
 
 def test_summarize_hand_worked():
@@ -24,3 +25,12 @@ def test_view_histograms_per_step():
     assert sorted(h) == [2, 3]
     assert h[2][4] == pytest.approx(1.0)  # both second views were viewpoint 5
     assert h[3][1] == pytest.approx(1.0)
+
+
+def test_degrees_flown_hand_worked():
+    angles = ViewpointGrid().angle_between_deg()
+    # ring 1 (45 degrees up), azimuth 0 -> azimuth 180 (id 10): the camera directions are
+    # (0, cos45, sin45) and (0, -cos45, sin45), at 90 degrees; ring 1 -> ring 3 at the same
+    # azimuth (id 37, 15 degrees up) is 30 degrees
+    flown = degrees_flown([[1], [1, 10], [1, 37, 1]], angles)
+    assert flown == pytest.approx([0.0, 90.0, 60.0])

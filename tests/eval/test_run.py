@@ -52,6 +52,7 @@ def test_fixed_k_takes_k_views_and_oracle_beats_passive(tiny_dataset, tiny_model
         assert desc["policy"] == f"fixed-{k}"
         assert all(r.num_views == k for r in recs)
         assert all(len(set(r.views)) == k for r in recs)
+        assert (m["avg_flown_deg"] > 0) == (k > 1)
     passive, _ = evaluate(loc, tok, ds, make_policy("passive")[0], "P+B", max_episodes=30)
     oracle, recs = evaluate(loc, tok, ds, make_policy("oracle")[0], "P+B", max_episodes=30)
     assert oracle["miou"] >= passive["miou"]

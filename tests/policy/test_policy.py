@@ -104,6 +104,19 @@ def test_sft_loss_is_bce_plus_masked_ce():
     assert pi.view_head.weight.grad.abs().sum() > 0
 
 
+def test_sft_continue_weight_weighs_the_continue_decisions_in_the_bce():
+    pi = _policy()
+    state, observed, available = _inputs(B=6)
+    actions = torch.tensor([0, 1, 0, 2, 0, 0])  # 4 Stop, 2 Continue
+    loss, parts = sft_loss(pi, state, observed, available, actions, continue_weight=2.0)
+    stop_logit, _ = pi.logits(state, observed, available)
+    per = F.binary_cross_entropy_with_logits(stop_logit, (actions == 0).float(), reduction="none").detach()
+    expected = (per[actions == 0].sum() + 2.0 * per[actions > 0].sum()) / (4 + 2 * 2.0)
+    assert parts["bce"] == pytest.approx(float(expected))
+    assert sft_loss(pi, state, observed, available, actions, continue_weight=1.0)[1]["bce"] == pytest.approx(
+        float(per.mean()))
+
+
 def test_save_load_roundtrip_and_bad_config(tmp_path):
     pi = _policy(use_history=False)
     pi.save(tmp_path / "run")

@@ -24,6 +24,7 @@ from activegeo.train.sft import (
     closed_loop,
     load_trained_policy,
     schedule,
+    stop_balance_weight,
     train_sft,
 )
 from activegeo.utils.errors import UserError
@@ -93,6 +94,17 @@ def test_resume_after_interruption_gives_the_same_weights(tiny_dataset, tiny_loc
         a, b = load_file(str(full / sub / "model.safetensors")), load_file(str(part / sub / "model.safetensors"))
         assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a), sub
     assert json.loads((full / "metrics.json").read_text()) == json.loads((part / "metrics.json").read_text())
+
+
+def test_stop_balance_weight_and_its_run(sft_run, tiny_dataset, tiny_localizer, oracle_run, tmp_path):
+    assert stop_balance_weight(torch.tensor([0, 0, 0, 5, 0, 2])) == 2.0  # 4 Stop, 2 Continue
+    assert stop_balance_weight(torch.tensor([0, 0])) == 1.0
+    run = train_sft(_cfg(tiny_dataset, tiny_localizer, oracle_run, tmp_path / "bal", epochs=1, stop_balance=True),
+                    progress=False)
+    actions = load_file(str(oracle_run / "trajectories.safetensors"))["action"]
+    saved = json.loads((run / "train_config.json").read_text())
+    assert saved["stop_balance"] and saved["continue_weight"] == stop_balance_weight(actions)
+    assert json.loads((sft_run / "train_config.json").read_text())["continue_weight"] == 1.0  # plain BCE
 
 
 def test_refuses_trajectories_of_another_localizer(tiny_dataset, oracle_run, tmp_path):

@@ -153,6 +153,8 @@ def _add_sft(sub) -> None:
     p.add_argument("--lr", type=float)
     p.add_argument("--hidden", type=int)
     p.add_argument("--no-history", action="store_true", help="ablation: no observation-history embedding")
+    p.add_argument("--stop-balance", action="store_true",
+                   help="weight the oracle's Continue decisions in the stop BCE by #Stop / #Continue")
     p.add_argument("--val-prompt", help="prompt of the val selection (default P+B+L)")
     p.add_argument("--val-max-episodes", type=int)
     p.add_argument("--resume", action="store_true", help="continue from the run's latest checkpoint")
@@ -165,7 +167,8 @@ def _run_sft(args: argparse.Namespace) -> int:
     settings = schedule(args.preset) | _overrides(
         args, ["epochs", "batch_size", "lr", "hidden", "val_prompt", "val_max_episodes"])
     cfg = SFTConfig(oracle=args.oracle, localizer=args.localizer, data=args.data, out=args.out,
-                    seed=args.seed, use_history=not args.no_history, resume=args.resume, **settings)
+                    seed=args.seed, use_history=not args.no_history, stop_balance=args.stop_balance,
+                    resume=args.resume, **settings)
     try:
         run = train_sft(cfg, progress=not args.no_progress)
     finally:

@@ -47,3 +47,10 @@ def view_histograms(view_sequences: Sequence[Sequence[int]], num_views: int, max
         if counts.sum() > 0:
             hist[step] = (counts / counts.sum()).tolist()
     return hist
+
+
+def degrees_flown(view_sequences: Sequence[Sequence[int]], angles_deg: np.ndarray) -> np.ndarray:
+    """(E,) degrees flown around the scene centre per episode: the sum over consecutive
+    viewpoints of ``angles_deg`` (M, M) (``ViewpointGrid.angle_between_deg``; ids from 1)."""
+    return np.array([sum(float(angles_deg[a - 1, b - 1]) for a, b in zip(seq[:-1], seq[1:], strict=True))
+                     for seq in view_sequences])

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from activegeo.data.dataset import Episode, GeoDataset
-from activegeo.eval.metrics import summarize, view_histograms
+from activegeo.eval.metrics import degrees_flown, summarize, view_histograms
 from activegeo.models.feature_cache import FeatureCache
 from activegeo.models.prompt_encoder import PromptBatch, make_prompt_batch, parse_prompt_spec
 from activegeo.rollout.engine import EpisodeRecord, EpisodeSpec, run_episodes
@@ -61,7 +61,8 @@ def evaluate(loc, tokenizer, ds: GeoDataset, policy, prompt: str = "P+B+L",
 
     Metrics: ``episodes``, ``miou``, ``miou_se``, ``acc25``, ``acc50``, ``avg_views``,
     ``miou_by_step``, ``view_histograms`` ({step: shares over viewpoints 1..M}),
-    ``stop_reasons`` (counts).
+    ``stop_reasons`` (counts), and ``avg_flown_deg`` (mean degrees flown around the scene
+    centre, what GRPO's movement cost charges) when the dataset knows its viewpoint grid.
     """
     parse_prompt_spec(prompt)
     eps = subsample(ds.episodes if episodes is None else episodes, max_episodes)
@@ -80,6 +81,8 @@ def evaluate(loc, tokenizer, ds: GeoDataset, policy, prompt: str = "P+B+L",
     for r in records:
         reasons[r.stop_reason] = reasons.get(r.stop_reason, 0) + 1
     metrics["stop_reasons"] = reasons
+    if ds.grid is not None:
+        metrics["avg_flown_deg"] = float(degrees_flown([r.views for r in records], ds.grid.angle_between_deg()).mean())
     return metrics, records
 
 

@@ -168,15 +168,18 @@ def sft_loss(
     observed: torch.Tensor,
     available: torch.Tensor,
     actions: torch.Tensor,
+    continue_weight: float = 1.0,
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """L_SFT = BCE(stop) + CE(view) over oracle decisions (SPEC §8).
 
     ``actions`` (B,) long oracle labels (0 = Stop).  BCE averages over all decisions, CE over
-    the Continue ones, with observed and unavailable views masked.
+    the Continue ones, with observed and unavailable views masked.  ``continue_weight``
+    weights the Continue decisions in the BCE (a weighted mean; 1 = SPEC §8's plain BCE).
     """
     stop_logit, view = policy.logits(state, observed, available)
     stop_target = (actions == 0).to(stop_logit.dtype)
-    bce = F.binary_cross_entropy_with_logits(stop_logit, stop_target)
+    w = torch.where(actions == 0, 1.0, continue_weight).to(stop_logit.dtype)
+    bce = (F.binary_cross_entropy_with_logits(stop_logit, stop_target, reduction="none") * w).sum() / w.sum()
     cont = actions > 0
     # a batch of only Stop labels has no view term (zero, but still part of the graph)
     ce = F.cross_entropy(view[cont], actions[cont] - 1) if cont.any() else stop_logit.sum() * 0

@@ -110,7 +110,10 @@ class GRPOConfig:
 SCHEDULES: dict[str, dict] = {
     "tiny": {"epochs": 1, "group": 4, "episodes_per_batch": 2, "max_episodes": 8, "lr": 3e-3,
              "val_every": 2, "val_max_episodes": 8},
-    "demo": {"epochs": 2, "group": 32, "episodes_per_batch": 8, "max_episodes": 240, "lr": 1e-4,
+    # lr 1e-3: at 1e-4 the 4 passes on a rollout batch never moved a ratio past the clip
+    # (clip fraction 0.000 in every demo run); at 1e-3 it is 0.013-0.020 and the greedy val
+    # result is the same
+    "demo": {"epochs": 2, "group": 32, "episodes_per_batch": 8, "max_episodes": 240, "lr": 1e-3,
              "val_every": 10, "val_max_episodes": 300},
     "paper": {"epochs": 2, "group": 32, "episodes_per_batch": 8, "lr": 1e-5, "val_every": 50},
 }

@@ -84,6 +84,10 @@ class SFTConfig:
     layers: int = 2
     use_history: bool = True
     """False = the "without observation-history embedding" ablation."""
+    stop_balance: bool = False
+    """Weight the oracle's Continue decisions in the stop BCE by (#Stop / #Continue), so both
+    classes weigh the same (ours; off = SPEC §8).  When the oracle rarely continues, the
+    plain BCE's stop head is above 0.5 in every state and SFT never takes a second view."""
     val_prompt: str = "P+B+L"
     val_max_episodes: int | None = None
     """Bound the val episodes (whole scenes in a seeded order)."""
@@ -195,6 +199,12 @@ def _replace_best(run: Path, policy: ActionPolicy, extra: dict) -> None:
 
 
 # --- the SFT trainer ---------------------------------------------------------------------
+def stop_balance_weight(actions: torch.Tensor) -> float:
+    """#Stop / #Continue of oracle labels (B,) long, 0 = Stop; 1 when nothing continues."""
+    n_continue = int((actions > 0).sum())
+    return (len(actions) - n_continue) / n_continue if n_continue else 1.0
+
+
 def _epoch_rows(n_total: int, seed: int, epoch: int, ctx: DistContext) -> torch.Tensor:
     """This rank's decision rows of ``epoch``; every rank gets the same count."""
     perm = torch.randperm(n_total, generator=torch.Generator().manual_seed(derive_seed(seed, "sft-epoch", epoch)))
@@ -223,6 +233,7 @@ def train_sft(cfg: SFTConfig, ctx: DistContext | None = None, progress: bool = T
     if t["state"].shape[1] != loc.state_dim:
         raise UserError(f"oracle states have {t['state'].shape[1]} features, the localizer gives "
                         f"{loc.state_dim}", Path(cfg.oracle))
+    continue_weight = stop_balance_weight(t["action"]) if cfg.stop_balance else 1.0
     params = list(policy.parameters())
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     rows_per_rank = data.num_decisions // ctx.world_size
@@ -236,7 +247,8 @@ def train_sft(cfg: SFTConfig, ctx: DistContext | None = None, progress: bool = T
     if ctx.is_main:
         run.mkdir(parents=True, exist_ok=True)
         save_config(run, dataclasses.asdict(cfg) | {"world_size": ctx.world_size,
-                                                    "policy": dataclasses.asdict(policy.cfg)})
+                                                    "policy": dataclasses.asdict(policy.cfg),
+                                                    "continue_weight": continue_weight})
     val = GeoDataset(cfg.data, "val")
     val_eps = select_episodes(val, cfg.val_max_episodes, cfg.seed)
     cache = FeatureCache(loc, val, ctx.device)
@@ -249,7 +261,8 @@ def train_sft(cfg: SFTConfig, ctx: DistContext | None = None, progress: bool = T
         sums = torch.zeros(3, dtype=torch.float64)
         for b, lo in enumerate(range(0, len(rows), cfg.batch_size)):
             idx = rows[lo:lo + cfg.batch_size]
-            loss, terms = sft_loss(policy, t["state"][idx], t["observed"][idx], t["available"][idx], t["action"][idx])
+            loss, terms = sft_loss(policy, t["state"][idx], t["observed"][idx], t["available"][idx], t["action"][idx],
+                                   continue_weight)
             check_finite(loss, epoch * steps_per_epoch + b, run)
             opt.zero_grad(set_to_none=True)
             loss.backward()
