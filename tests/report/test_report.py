@@ -16,7 +16,7 @@ from PIL import Image
 
 from activegeo.cli.main import main
 from activegeo.data.dataset import Episode, GeoDataset
-from activegeo.eval.metrics import summarize, view_histograms
+from activegeo.eval.metrics import degrees_flown, summarize, view_histograms
 from activegeo.eval.run import miou_by_step
 from activegeo.geometry.boxes import iou
 from activegeo.report.figures import ACCURACY_SIZE, HISTOGRAM_SIZE, IOU_STEP_SIZE
@@ -71,6 +71,7 @@ def make_fake_run(data_root: Path, run_dir: Path) -> dict[str, dict]:
             view_histograms={str(k): v for k, v in
                              view_histograms([r["views"] for r in rows], ds.num_views).items()},
             stop_reasons={"policy": len(rows)},
+            avg_flown_deg=float(degrees_flown([r["views"] for r in rows], ds.grid.angle_between_deg()).mean()),
             config={"split": split, "prompt": prompt, "data": str(run_dir / "data"), "policy": policy})
         if lam is not None:
             metrics.update(lam=lam, learned=True, label=f"GRPO λ={lam:g}")
@@ -116,8 +117,8 @@ def test_table_has_one_row_per_evaluation_with_its_numbers(report):
     for name, m in report.evals.items():
         cells = re.findall(r"<td[^>]*>(.*?)</td>", rows[name])
         assert cells[1].replace("<b>", "").replace("</b>", "") == f"{m['miou']:.3f} ± {m['miou_se']:.3f}"
-        assert cells[2:6] == [f"{m['acc25']:.3f}", f"{m['acc50']:.3f}", f"{m['avg_views']:.2f}",
-                              str(len(m["rows"]))]
+        assert cells[2:7] == [f"{m['acc25']:.3f}", f"{m['acc50']:.3f}", f"{m['avg_views']:.2f}",
+                              f"{m['avg_flown_deg']:.0f}", str(len(m["rows"]))]
     # grouped by split/prompt, test before zero-shot; baselines, then GRPO by lambda, then the oracle
     order = re.findall(r"data-eval='([^']+)'", report.html)
     assert order == ["passive-test", "fixed2-test", "grpo-lam0", "grpo-lam0.01", "grpo-lam0.1",

@@ -66,17 +66,21 @@ def _num(x) -> str:
     return "—" if x is None else f"{float(x):.3f}"
 
 
+def _flown(x) -> str:
+    return "—" if x is None else f"{float(x):.0f}"
+
+
 def metrics_table(evals: list[Evaluation]) -> str:
     """HTML table: a header row per split/prompt group, then one row per evaluation; the
     best non-oracle mIoU of a group in bold."""
     rows = ["<table><tr><th class='name'>policy</th><th>mIoU ± se</th><th>Acc@.25</th>"
-            "<th>Acc@.50</th><th>Avg. Views</th><th>episodes</th><th class='name'>source</th></tr>"]
+            "<th>Acc@.50</th><th>Avg. Views</th><th>flown (°)</th><th>episodes</th><th class='name'>source</th></tr>"]
     groups = sorted({e.group for e in evals}, key=group_key)
     for g in groups:
         members = [e for e in evals if e.group == g]
         methods = {e.metrics["miou"] for e in members if e.kind != "oracle"}
         best = max(methods) if len(methods) > 1 else None  # nothing to single out in a tie of all
-        rows.append(f"<tr class='group'><th colspan='7'>{escape(figures.group_name(g))}</th></tr>")
+        rows.append(f"<tr class='group'><th colspan='8'>{escape(figures.group_name(g))}</th></tr>")
         for e in members:
             m = e.metrics
             miou = f"{_num(m['miou'])} ± {_num(m.get('miou_se'))}"
@@ -87,7 +91,8 @@ def metrics_table(evals: list[Evaluation]) -> str:
             rows.append(
                 f"<tr class='eval {e.kind}' data-eval='{escape(e.name)}'><td class='name'>{escape(name)}</td>"
                 f"<td>{miou}</td><td>{_num(m['acc25'])}</td><td>{_num(m['acc50'])}</td>"
-                f"<td>{float(m['avg_views']):.2f}</td><td>{int(m['episodes'])}</td>"
+                f"<td>{float(m['avg_views']):.2f}</td><td>{_flown(m.get('avg_flown_deg'))}</td>"
+                f"<td>{int(m['episodes'])}</td>"
                 f"<td class='src'>eval/{escape(e.name)}/metrics.json</td></tr>")
     rows.append("</table>")
     return "\n".join(rows)
