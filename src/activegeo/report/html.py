@@ -62,12 +62,8 @@ def _figure(path: Path, caption: str) -> str:
     return f"<figure>{_img(path, path.stem)}<figcaption>{caption}</figcaption></figure>"
 
 
-def _num(x) -> str:
-    return "—" if x is None else f"{float(x):.3f}"
-
-
-def _flown(x) -> str:
-    return "—" if x is None else f"{float(x):.0f}"
+def _num(x, digits: int = 3) -> str:
+    return "—" if x is None else f"{float(x):.{digits}f}"
 
 
 def metrics_table(evals: list[Evaluation]) -> str:
@@ -91,7 +87,7 @@ def metrics_table(evals: list[Evaluation]) -> str:
             rows.append(
                 f"<tr class='eval {e.kind}' data-eval='{escape(e.name)}'><td class='name'>{escape(name)}</td>"
                 f"<td>{miou}</td><td>{_num(m['acc25'])}</td><td>{_num(m['acc50'])}</td>"
-                f"<td>{float(m['avg_views']):.2f}</td><td>{_flown(m.get('avg_flown_deg'))}</td>"
+                f"<td>{float(m['avg_views']):.2f}</td><td>{_num(m.get('avg_flown_deg'), 0)}</td>"
                 f"<td>{int(m['episodes'])}</td>"
                 f"<td class='src'>eval/{escape(e.name)}/metrics.json</td></tr>")
     rows.append("</table>")
