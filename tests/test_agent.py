@@ -54,7 +54,8 @@ def test_agent_matches_the_engine_and_acquires_only_chosen_views(agent_and_data)
         assert len(res.boxes) == len(res.views) <= 7
         s = ds.load_satellite(ep.scene).shape[0]
         assert all(0 <= v <= s + 1e-6 for v in res.box)
-        _, recs = evaluate(agent.loc, agent.tok, ds, LearnedPolicy(agent.policy.policy), "P+B+L", episodes=[ep])
+        _, recs = evaluate(agent.loc, agent.tok, ds, LearnedPolicy(agent.policy.policy), "P+B+L", episodes=[ep],
+                           precision="fp32")  # the agent runs in fp32
         assert recs[0].views == res.views
         np.testing.assert_allclose(recs[0].boxes[-1], res.box, atol=1e-4)
 

@@ -19,7 +19,7 @@ def demo_dir(tmp_path_factory):
 
 
 def test_demo_writes_every_stage_metrics_and_report(demo_dir):
-    for run in ("base", "multiview", "sft", "grpo-lam0.01"):
+    for run in ("encoder", "base", "multiview", "sft", "grpo-lam0.01"):
         assert json.loads((demo_dir / "runs" / run / "latest.json").read_text())["done"]
     for name in EVALS:
         m = json.loads((demo_dir / "eval" / name / "metrics.json").read_text())
@@ -32,7 +32,7 @@ def test_demo_writes_every_stage_metrics_and_report(demo_dir):
     passive = json.loads((demo_dir / "eval" / "test-PBL-passive" / "metrics.json").read_text())
     assert passive["avg_views"] == 1.0 and passive["split"] == "test" and passive["prompt"] == "P+B+L"
     summary = json.loads((demo_dir / "summary.json").read_text())
-    assert len(summary["rows"]) == 12
+    assert len(summary["rows"]) == 14  # 7 rows (passive, multi-view at 1 view, fixed 2, random, SFT, GRPO, oracle) x 2 splits
     assert (demo_dir / "report" / "index.html").is_file()
     assert (demo_dir / "table.md").read_text().strip() == format_table(summary["rows"])
 

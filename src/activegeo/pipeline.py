@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from activegeo.utils.io import read_json
+from activegeo.utils.precision import resolve_precision
 
 
 @dataclass
@@ -48,6 +49,16 @@ class StageLog:
         return f"{s // 60:02d}:{s % 60:02d}"
 
 
+# what the view-robust encoder (ours) adds to a MoPT schedule, per stage
+REID_SETTINGS = {"single": {"model": {"image_backbone": "dual"}}, "multiview": {"aux_reid": 1.0}}
+
+
+def merge_reid(settings: dict, stage: str) -> dict:
+    """``settings`` of ``stage`` with :data:`REID_SETTINGS` merged in."""
+    extra = REID_SETTINGS.get(stage, {})
+    return {**settings, **extra, "model": {**settings.get("model", {}), **extra.get("model", {})}}
+
+
 def run_done(run: Path) -> bool:
     """A trainer run whose latest checkpoint is its final one."""
     pointer = Path(run) / "latest.json"
@@ -58,8 +69,15 @@ class Workspace:
     """Paths and idempotent steps of one demo / reproduce folder."""
 
     def __init__(self, out: str | Path, preset: str, seed: int = 0, workers: int = 2,
-                 log: StageLog | None = None, progress: bool = True):
+                 log: StageLog | None = None, progress: bool = True, data: str | Path | None = None,
+                 reid: bool = True):
+        """``data``: the dataset folder when it is not ``OUT/data`` (the seeds table trains
+        every seed on the first seed's data).  ``reid``: MoPT localizers use the view-robust
+        encoder (ours: ``image_backbone=dual`` with this workspace's encoder run, and the
+        re-identification auxiliary in stage multiview); False = the paper's plain encoder."""
         self.out, self.preset, self.seed, self.workers = Path(out), preset, seed, workers
+        self.reid = reid
+        self._data = Path(data) if data is not None else self.out / "data"
         self.log = log or StageLog()
         self.progress = progress
         # evaluations of one workspace share loaded localizers, opened splits and feature
@@ -71,7 +89,7 @@ class Workspace:
     # --- paths -------------------------------------------------------------------------
     @property
     def data(self) -> Path:
-        return self.out / "data"
+        return self._data
 
     def run_path(self, name: str) -> Path:
         return self.out / "runs" / name
@@ -88,6 +106,16 @@ class Workspace:
                                            progress=self.progress))
         return self.data
 
+    def encoder(self, name: str = "encoder", **overrides) -> Path:
+        """Train (or reuse) the view-robust encoder run ``name`` (ours, SPEC §5)."""
+        from activegeo.train.encoder import EncoderTrainConfig, schedule, train_encoder
+
+        run = self.run_path(name)
+        cfg = EncoderTrainConfig(data=str(self.data), out=str(run), seed=self.seed, resume=True,
+                                 **(schedule(self.preset) | overrides))
+        self.log.run(f"encoder {name}", run_done(run), lambda: train_encoder(cfg, progress=self.progress))
+        return run
+
     def localizer(self, name: str, stage: str, init: str | None = None, schedule_key: str | None = None,
                   **overrides) -> Path:
         """Train (or reuse) a localizer run; its schedule is the preset's ``schedule_key``
@@ -97,8 +125,12 @@ class Workspace:
 
         run = self.run_path(name)
         preset_settings = schedule(self.preset, schedule_key or stage)
+        if self.reid and (schedule_key or stage) != "baseline":
+            preset_settings = merge_reid(preset_settings, stage)
         settings = preset_settings | overrides
         settings["model"] = merge_settings(preset_settings.get("model", {}), overrides.get("model", {}))
+        if settings["model"].get("image_backbone") == "dual" and not settings["model"].get("reid_encoder"):
+            settings["model"]["reid_encoder"] = str(self.encoder())
         cfg = LocalizerTrainConfig(data=str(self.data), out=str(run), stage=stage,
                                    init=str(self.run_path(init)) if init else None, seed=self.seed,
                                    resume=True, **settings)
@@ -144,7 +176,7 @@ class Workspace:
     def evaluate(self, name: str, localizer: str, policy: str, split: str, prompt: str,
                  k: str | int = 2, label: str | None = None, extra: dict | None = None,
                  max_episodes: int | None = None) -> dict:
-        """Evaluate (or reuse) ``policy`` -> its metrics.json contents.
+        """Evaluate (or reuse) ``policy`` -> its metrics.json contents plus ``name``.
 
         ``policy`` is a built-in name or the name of a policy run of this workspace.
         """
@@ -157,7 +189,7 @@ class Workspace:
         out = self.eval_path(name)
         if (out / "metrics.json").is_file():
             self.log.run(f"eval {name}", True, lambda: None)
-            return read_json(out / "metrics.json")
+            return {**read_json(out / "metrics.json"), "name": name}
 
         def go():
             if localizer not in self._localizers:  # hashed once: the cache key of its encoders
@@ -168,20 +200,23 @@ class Workspace:
                 self._datasets[split] = GeoDataset(self.data, split)
             ds = self._datasets[split]
             key = (encoders, split)
+            device = next(loc.parameters()).device
+            precision = resolve_precision("auto", device)
             if key not in self._caches:
-                self._caches[key] = FeatureCache(loc, ds, next(loc.parameters()).device)
+                self._caches[key] = FeatureCache(loc, ds, device, precision=precision)
             pol = policy if policy in BUILTIN else str(self.run_path(policy))
             engine_policy, desc = make_policy(pol, loc, tok, self.data, k, self.seed, prompt)
             t0 = time.time()
             limit = max_episodes or EVAL_EPISODES.get(self.preset, {}).get(split)
             metrics, records = evaluate(loc, tok, ds, engine_policy, prompt, cache=self._caches[key],
-                                        max_episodes=limit)
+                                        max_episodes=limit, precision=precision)
             config = {"split": split, "prompt": prompt, "localizer": str(self.run_path(localizer)),
-                      "data": str(self.data), "seed": self.seed, "max_episodes": limit, **desc}
+                      "data": str(self.data), "seed": self.seed, "max_episodes": limit,
+                      "precision_resolved": precision, **desc}
             metrics = {"split": split, "prompt": prompt, **desc, "label": label or name, **(extra or {}),
                        **metrics, "seconds": round(time.time() - t0, 2)}
             write_results(out, metrics, records, config)
-            return metrics
+            return {**metrics, "name": name}
 
         return self.log.run(f"eval {name}", False, go)
 
@@ -200,6 +235,8 @@ def demo_evaluations(ws: Workspace) -> list[dict]:
         tag = f"{split}-{prompt.replace('+', '')}"
         rows.append(ws.evaluate(f"{tag}-passive", "base", "passive", split, prompt,
                                 label="passive (MoPT, 1 view)"))
+        rows.append(ws.evaluate(f"{tag}-multiview-fixed1", "multiview", "fixed-k", split, prompt, k=1,
+                                label="multi-view localizer, 1 view"))
         rows.append(ws.evaluate(f"{tag}-fixed2", "multiview", "fixed-k", split, prompt, k=2,
                                 label="fixed 2 views"))
         rows.append(ws.evaluate(f"{tag}-random", "multiview", "fixed-k", split, prompt, k="random",
@@ -217,13 +254,18 @@ def run_demo(out: str | Path, preset: str = "demo", seed: int = 0, workers: int 
     """Every stage of ActiveMoPT on SynthGeo ``preset``; returns the table rows and the log."""
     ws = Workspace(out, preset, seed, workers, progress=progress)
     ws.build_data()
+    train_demo_stages(ws)
+    rows = demo_evaluations(ws)
+    return rows, ws.log
+
+
+def train_demo_stages(ws: Workspace) -> None:
+    """Every training stage of the demo (the encoder comes with the base when it uses one)."""
     ws.localizer("base", "single")
     ws.localizer("multiview", "multiview", init="base")
     ws.oracle("oracle", "multiview")
     ws.sft("sft", "oracle", "multiview")
     ws.grpo(f"grpo-lam{DEMO_LAMBDA}", "sft", "multiview", lam=DEMO_LAMBDA)
-    rows = demo_evaluations(ws)
-    return rows, ws.log
 
 
 def format_table(rows: list[dict]) -> str:

@@ -382,8 +382,13 @@ TABLES: dict[str, tuple[str, Callable[[Tables], tuple[str, list]]]] = {
 def reproduce(table: str, out: str | Path, preset: str = "demo", seed: int = 0, workers: int = 2,
               progress: bool = True) -> Path:
     """Run or reuse what ``table`` needs; write ``OUT/tables/<table>.md`` and ``.json``."""
+    if table == "seeds":  # several workspaces, one per training seed
+        from activegeo.seeds import DEFAULT_SEEDS, write_seeds_table
+
+        seeds = tuple(dict.fromkeys((seed, *(s for s in DEFAULT_SEEDS if s != seed))))
+        return write_seeds_table(out, preset, seeds, workers, progress)
     if table not in TABLES:
-        raise UserError(f"unknown table {table!r} (choose from {', '.join(TABLES)})")
+        raise UserError(f"unknown table {table!r} (choose from {', '.join([*TABLES, 'seeds'])})")
     title, build = TABLES[table]
     ws = Workspace(out, preset, seed, workers, progress=progress)
     markdown, rows = build(Tables(ws))

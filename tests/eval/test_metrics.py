@@ -34,3 +34,15 @@ def test_degrees_flown_hand_worked():
     # azimuth (id 37, 15 degrees up) is 30 degrees
     flown = degrees_flown([[1], [1, 10], [1, 37, 1]], angles)
     assert flown == pytest.approx([0.0, 90.0, 60.0])
+
+
+def test_clustered_se_hand_worked():
+    from activegeo.eval.metrics import clustered_se, paired_difference
+
+    # within-scene deviations cancel: no between-scene spread, no error
+    assert clustered_se([1, 3, 2, 2], ["a", "a", "b", "b"]) == 0.0
+    # scene sums -2 and +2 around the mean 2: sqrt(2 / 1 * 8) / 4 = 1
+    assert abs(clustered_se([1, 1, 3, 3], ["a", "a", "b", "b"]) - 1.0) < 1e-12
+    assert clustered_se([1, 2, 3], ["a", "a", "a"]) == 0.0  # one scene: undefined, reported 0
+    d = paired_difference([1, 1, 3, 3], [0, 0, 0, 0], ["a", "a", "b", "b"])
+    assert d["diff"] == 2.0 and abs(d["se"] - 1.0) < 1e-12 and abs(d["lo"] - 0.04) < 1e-12

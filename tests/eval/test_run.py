@@ -30,13 +30,16 @@ def tiny_model(tiny_dataset):
     return loc, tok
 
 
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
 @pytest.mark.parametrize("name,k", [("fixed-k", "random"), ("oracle", 2), ("random", 2)])
-def test_batched_and_one_at_a_time_agree(tiny_dataset, tiny_model, name, k):
+def test_batched_and_one_at_a_time_agree(tiny_dataset, tiny_model, name, k, precision):
     loc, tok = tiny_model
     ds = GeoDataset(tiny_dataset, "test")
     policy, _ = make_policy(name, loc, tok, tiny_dataset, k=k)
-    m_batch, r_batch = evaluate(loc, tok, ds, policy, "P+B+L", batch_size=64, max_episodes=40)
-    m_one, r_one = evaluate(loc, tok, ds, policy, "P+B+L", batch_size=1, max_episodes=40)
+    m_batch, r_batch = evaluate(loc, tok, ds, policy, "P+B+L", batch_size=64, max_episodes=40,
+                                precision=precision)
+    m_one, r_one = evaluate(loc, tok, ds, policy, "P+B+L", batch_size=1, max_episodes=40,
+                            precision=precision)
     same = sum(a.views == b.views for a, b in zip(r_batch, r_one, strict=True))
     assert same / len(r_batch) >= 0.999
     for key in ("miou", "acc25", "acc50", "avg_views"):

@@ -56,8 +56,9 @@ def test_loss_falls_and_the_kept_policy_is_the_best_val_epoch(sft_run, tiny_data
     loc, tok, _ = load_trained_localizer(tiny_localizer)
     val = GeoDataset(tiny_dataset, "val")
     policy, cfg = load_trained_policy(sft_run)
+    precision = cfg["precision_resolved"]
     again = closed_loop(loc, tok, val, select_episodes(val, cfg["val_max_episodes"], 0), policy, "P+B+L",
-                        FeatureCache(loc, val, "cpu"), DistContext())
+                        FeatureCache(loc, val, "cpu", precision=precision), DistContext(), precision=precision)
     assert again["miou"] == pytest.approx(m["miou"], abs=1e-9)
     assert again["avg_views"] == pytest.approx(m["avg_views"])
     assert latest_checkpoint(sft_run)[1] == {"step": 4, "dir": "ckpt-0000004", "done": True}

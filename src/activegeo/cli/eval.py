@@ -26,6 +26,8 @@ def register(subparsers) -> None:
     p.add_argument("--batch-size", type=int, default=256, help="episodes stepped together (1 = one at a time)")
     p.add_argument("--max-episodes", type=int, help="a seeded random subset of the split's episodes")
     p.add_argument("--cache-dir", help="spill encoded scene features to this folder (reused across runs)")
+    p.add_argument("--precision", default="auto", choices=["auto", "fp32", "bf16", "fp16"],
+                   help="the localizer's forward precision (auto: bf16 where the hardware has fast bf16)")
     p.add_argument("--max-cached-scenes", type=int,
                    help="scenes kept in memory at once (least recently used go to --cache-dir or are re-encoded)")
     p.set_defaults(func=_run)
@@ -38,18 +40,22 @@ def _run(args: argparse.Namespace) -> int:
     from activegeo.models.feature_cache import FeatureCache
     from activegeo.models.prompt_encoder import parse_prompt_spec
     from activegeo.train.localizer import load_trained_localizer
+    from activegeo.utils.precision import resolve_precision
 
     parse_prompt_spec(args.prompt)
     t0 = time.time()
     loc, tok, _ = load_trained_localizer(args.localizer)
     ds = GeoDataset(args.data, args.split)
     policy, desc = make_policy(args.policy, loc, tok, args.data, args.k, args.seed, args.prompt)
-    cache = FeatureCache(loc, ds, next(loc.parameters()).device, disk_dir=args.cache_dir,
-                         max_in_memory=args.max_cached_scenes)
+    device = next(loc.parameters()).device
+    precision = resolve_precision(args.precision, device)
+    cache = FeatureCache(loc, ds, device, disk_dir=args.cache_dir, max_in_memory=args.max_cached_scenes,
+                         precision=precision)
     metrics, records = evaluate(loc, tok, ds, policy, args.prompt, cache=cache, batch_size=args.batch_size,
-                                max_episodes=args.max_episodes)
+                                max_episodes=args.max_episodes, precision=precision)
     config = {"split": args.split, "prompt": args.prompt, "localizer": args.localizer,
               "data": args.data, "seed": args.seed, "batch_size": args.batch_size,
+              "precision": args.precision, "precision_resolved": precision,
               "max_episodes": args.max_episodes, **desc}
     metrics = {"split": args.split, "prompt": args.prompt, **desc, **metrics,
                "seconds": round(time.time() - t0, 2)}

@@ -20,10 +20,11 @@ def register(subparsers) -> None:
         "2a/3a/supervision/3b/history/delta-rho about 10-20 minutes (1-2 extra runs each), "
         "oracle-threshold about 5 minutes, aux about 20 minutes (1 extra base run), agent about "
         "10 minutes (2 extra GRPO runs and 16 evaluations), pi-weights "
-        "about an hour (9 extra multi-view runs). "
-        f"Tables: {listing}.",
+        "about an hour (9 extra multi-view runs), seeds the whole demo once per extra seed "
+        "(seeds 0, 1, 2, --seed first). "
+        f"Tables: {listing}; seeds: the demo's rows over 3 training seeds (mean ± sd, paired intervals).",
     )
-    p.add_argument("--table", required=True, choices=list(TABLES))
+    p.add_argument("--table", required=True, choices=[*TABLES, "seeds"])
     p.add_argument("--preset", default="demo")
     p.add_argument("--out", help="workspace folder (default: runs/<preset>; the demo's folder is reused)")
     p.add_argument("--seed", type=int, default=0)

@@ -38,6 +38,10 @@ def _add_localizer(sub) -> None:
     p.add_argument("--pi-weights", type=float, nargs=3, metavar=("W_S", "W_M", "W_R"))
     p.add_argument("--tau", type=float)
     p.add_argument("--every-step", action="store_true", help="ablation: supervise every step")
+    p.add_argument("--aux-reid", type=float,
+                   help="multiview: weight of the re-identification auxiliary on Attn_mv (ours)")
+    p.add_argument("--precision", choices=["auto", "fp32", "bf16", "fp16"],
+                   help="forward precision (auto: bf16 autocast where the hardware has fast bf16)")
     p.add_argument("--model", action="append", default=[], metavar="NAME|KEY=VALUE",
                    help="stage single: an architecture NAME (mopt, the default; or a passive baseline: "
                         "detgeo, ocgnet, recot, trogeo) or a builder setting KEY=VALUE, e.g. d=96, "
@@ -75,7 +79,8 @@ def _run_localizer(args: argparse.Namespace) -> int:
     settings = schedule(args.preset, args.stage)
     overrides = {"steps": args.steps, "batch_size": args.batch_size, "lr": args.lr,
                  "checkpoint_every": args.checkpoint_every, "max_scenes": args.max_scenes,
-                 "tau": args.tau, "pi_weights": tuple(args.pi_weights) if args.pi_weights else None}
+                 "tau": args.tau, "pi_weights": tuple(args.pi_weights) if args.pi_weights else None,
+                 "aux_reid": args.aux_reid, "precision": args.precision}
     settings |= {k: v for k, v in overrides.items() if v is not None}
     try:
         settings["model"] = merge_settings(settings.get("model", {}), parse_model_settings(args.model))
@@ -94,6 +99,39 @@ def _run_localizer(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_encoder(sub) -> None:
+    p = sub.add_parser(
+        "encoder", help="train the view-robust image encoder (ours; frozen in the localizer)",
+        description="Symmetric cell InfoNCE on SynthGeo's exact correspondences: the target's cell in "
+        "two drone views and on the satellite are positives, every other cell of the batch a negative. "
+        "Use the run with: train localizer --model image_backbone=dual --model reid_encoder=RUN.")
+    p.add_argument("--data", required=True, help="dataset root (SPEC §3 layout)")
+    p.add_argument("--out", required=True, help="run folder")
+    p.add_argument("--preset", default="demo", help="schedule preset: tiny, demo, paper, large")
+    p.add_argument("--steps", type=int)
+    p.add_argument("--batch-size", type=int)
+    p.add_argument("--lr", type=float)
+    p.add_argument("--tau", type=float, help="InfoNCE temperature")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--precision", choices=["auto", "fp32", "bf16", "fp16"])
+    p.add_argument("--resume", action="store_true", help="continue from the run's latest checkpoint")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_run_encoder)
+
+
+def _run_encoder(args: argparse.Namespace) -> int:
+    from activegeo.train.encoder import EncoderTrainConfig, schedule, train_encoder
+
+    settings = schedule(args.preset) | _overrides(args, ["steps", "batch_size", "lr", "tau", "precision"])
+    cfg = EncoderTrainConfig(data=args.data, out=args.out, seed=args.seed, resume=args.resume, **settings)
+    try:
+        run = train_encoder(cfg, progress=not args.no_progress)
+    finally:
+        shutdown_distributed()
+    print(f"encoder run: {run}")
+    return 0
+
+
 def _overrides(args: argparse.Namespace, names: list[str]) -> dict:
     """The options the user gave (not None), by config field name."""
     return {n: getattr(args, n) for n in names if getattr(args, n) is not None}
@@ -105,6 +143,8 @@ def _add_common_policy_args(p) -> None:
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--preset", default="demo", help="schedule preset: tiny, demo, paper, large")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--precision", choices=["auto", "fp32", "bf16", "fp16"],
+                   help="the frozen localizer's forward precision (auto: bf16 where the hardware has fast bf16)")
     p.add_argument("--no-progress", action="store_true")
 
 
@@ -128,7 +168,7 @@ def _run_oracle(args: argparse.Namespace) -> int:
     from activegeo.train.oracle import OracleConfig, run_oracle, schedule
 
     settings = schedule(args.preset) | _overrides(
-        args, ["stop_iou", "min_gain", "max_obs", "max_episodes", "prompt", "chunk"])
+        args, ["stop_iou", "min_gain", "max_obs", "max_episodes", "prompt", "chunk", "precision"])
     cfg = OracleConfig(localizer=args.localizer, data=args.data, out=args.out, split=args.split,
                        seed=args.seed, **settings)
     try:
@@ -165,7 +205,7 @@ def _run_sft(args: argparse.Namespace) -> int:
     from activegeo.train.sft import SFTConfig, schedule, train_sft
 
     settings = schedule(args.preset) | _overrides(
-        args, ["epochs", "batch_size", "lr", "hidden", "val_prompt", "val_max_episodes"])
+        args, ["epochs", "batch_size", "lr", "hidden", "val_prompt", "val_max_episodes", "precision"])
     cfg = SFTConfig(oracle=args.oracle, localizer=args.localizer, data=args.data, out=args.out,
                     seed=args.seed, use_history=not args.no_history, stop_balance=args.stop_balance,
                     resume=args.resume, **settings)
@@ -209,7 +249,8 @@ def _run_grpo(args: argparse.Namespace) -> int:
 
     settings = schedule(args.preset) | _overrides(
         args, ["lam", "lam_move", "group", "epochs", "lr", "beta", "clip", "update_passes",
-               "episodes_per_batch", "max_episodes", "prompt", "val_every", "val_prompt", "val_max_episodes"])
+               "episodes_per_batch", "max_episodes", "prompt", "val_every", "val_prompt", "val_max_episodes",
+               "precision"])
     cfg = GRPOConfig(sft=args.sft, localizer=args.localizer, data=args.data, out=args.out, seed=args.seed,
                      delta_rho=not args.no_delta_rho, resume=args.resume, **settings)
     try:
@@ -229,6 +270,7 @@ def _print_selection(name: str, run) -> None:
 def register(subparsers) -> None:
     p = subparsers.add_parser("train", help="train a localizer or the action policy")
     sub = p.add_subparsers(dest="train_command", required=True)
+    _add_encoder(sub)
     _add_localizer(sub)
     _add_oracle(sub)
     _add_sft(sub)

@@ -54,3 +54,26 @@ def degrees_flown(view_sequences: Sequence[Sequence[int]], angles_deg: np.ndarra
     viewpoints of ``angles_deg`` (M, M) (``ViewpointGrid.angle_between_deg``; ids from 1)."""
     return np.array([sum(float(angles_deg[a - 1, b - 1]) for a, b in zip(seq[:-1], seq[1:], strict=True))
                      for seq in view_sequences])
+
+
+def clustered_se(values: Sequence[float], groups: Sequence[str]) -> float:
+    """Standard error of ``mean(values)`` when episodes of one group (scene) are correlated:
+    the cluster-robust estimate sqrt(S / (S - 1) * sum_s (sum_{i in s} (x_i - mean))^2) / n
+    over the S groups; 0 with fewer than two groups."""
+    x = np.asarray(values, dtype=np.float64)
+    if x.size == 0:
+        raise ValueError("no values")
+    names, idx = np.unique(np.asarray(groups), return_inverse=True)
+    if len(names) < 2:
+        return 0.0
+    sums = np.bincount(idx, weights=x - x.mean(), minlength=len(names))
+    return float(np.sqrt(len(names) / (len(names) - 1) * np.sum(sums**2)) / x.size)
+
+
+def paired_difference(a: Sequence[float], b: Sequence[float], groups: Sequence[str]) -> dict[str, float]:
+    """``mean(a - b)`` of two policies on the same episodes (aligned), with the scene-clustered
+    standard error and a 95% interval (normal approximation): {diff, se, lo, hi}."""
+    d = np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64)
+    se = clustered_se(d, groups)
+    return {"diff": float(d.mean()), "se": se, "lo": float(d.mean() - 1.96 * se),
+            "hi": float(d.mean() + 1.96 * se)}

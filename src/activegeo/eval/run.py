@@ -14,11 +14,12 @@ import numpy as np
 import torch
 
 from activegeo.data.dataset import Episode, GeoDataset
-from activegeo.eval.metrics import degrees_flown, summarize, view_histograms
+from activegeo.eval.metrics import clustered_se, degrees_flown, summarize, view_histograms
 from activegeo.models.feature_cache import FeatureCache
 from activegeo.models.prompt_encoder import PromptBatch, make_prompt_batch, parse_prompt_spec
 from activegeo.rollout.engine import EpisodeRecord, EpisodeSpec, run_episodes
 from activegeo.utils.io import atomic_write_json, atomic_write_jsonl
+from activegeo.utils.precision import resolve_precision
 
 TEST_PROMPTS = ("P", "B", "L", "P+B", "P+L", "B+L", "P+B+L")
 ZEROSHOT_PROMPTS = ("P", "B", "P+B")
@@ -56,24 +57,32 @@ def miou_by_step(records: Sequence[EpisodeRecord], max_steps: int = 7) -> list[f
 
 def evaluate(loc, tokenizer, ds: GeoDataset, policy, prompt: str = "P+B+L",
              cache: FeatureCache | None = None, batch_size: int = 256,
-             max_episodes: int | None = None, episodes: Sequence[Episode] | None = None):
+             max_episodes: int | None = None, episodes: Sequence[Episode] | None = None,
+             precision: str = "auto"):
     """Run ``policy`` on the episodes of ``ds`` -> (metrics dict, records).
 
-    Metrics: ``episodes``, ``miou``, ``miou_se``, ``acc25``, ``acc50``, ``avg_views``,
+    Metrics: ``episodes``, ``miou``, ``miou_se`` (over episodes), ``miou_se_scenes`` (clustered
+    by scene, :func:`~activegeo.eval.metrics.clustered_se`), ``acc25``, ``acc50``, ``avg_views``,
     ``miou_by_step``, ``view_histograms`` ({step: shares over viewpoints 1..M}),
     ``stop_reasons`` (counts), and ``avg_flown_deg`` (mean degrees flown around the scene
     centre, what GRPO's movement cost charges) when the dataset knows its viewpoint grid.
+    ``precision``: the localizer's forward precision (``auto``, ``fp32``, ``bf16``; see
+    :mod:`activegeo.utils.precision`), also that of a cache made here.
     """
     parse_prompt_spec(prompt)
+    device = next(loc.parameters()).device
+    precision = resolve_precision(precision, device)
     eps = subsample(ds.episodes if episodes is None else episodes, max_episodes)
     if cache is None:  # not ``cache or``: an empty shared cache has len 0 and would be replaced
-        cache = FeatureCache(loc, ds, next(loc.parameters()).device)
+        cache = FeatureCache(loc, ds, device, precision=precision)
     specs = episode_specs(ds, eps)
     batch = prompt_batch(ds, eps, tokenizer, prompt)
     sat_px = int(ds.load_satellite(eps[0].scene).shape[1])
     with torch.no_grad():
-        records = run_episodes(loc, cache, specs, batch, policy, sat_px, batch_size=batch_size)
+        records = run_episodes(loc, cache, specs, batch, policy, sat_px, batch_size=batch_size,
+                               precision=precision)
     metrics = summarize([r.final_iou for r in records], [r.num_views for r in records])
+    metrics["miou_se_scenes"] = clustered_se([r.final_iou for r in records], [r.scene for r in records])
     metrics["miou_by_step"] = miou_by_step(records)
     metrics["view_histograms"] = {str(k): v for k, v in
                                   view_histograms([r.views for r in records], ds.num_views).items()}

@@ -5,7 +5,8 @@ Image encoders map ``(B, 3, H, W)`` float images in [0, 1] to tokens ``(B, N, d)
 feature map, so token ``i`` covers cell ``(i // w, i % w)``.
 Text encoders map ``ids (B, L) long`` and ``pad (B, L) bool (True = padding)`` to ``(B, L, d)``.
 
-Registry names: image ``"cnn"`` (default, small, trained from scratch) and ``"dinov2"``
+Registry names: image ``"cnn"`` (default, small, trained from scratch), ``"dual"`` (that
+CNN plus the frozen view-robust encoder of :mod:`activegeo.models.reid`) and ``"dinov2"``
 (``transformers`` weights from a local directory); text ``"words"`` (default, small
 transformer over word ids) and ``"clip"`` (``CLIPTextModel`` from a local directory).
 Nothing is ever downloaded: pretrained weights load with ``local_files_only=True``.
@@ -188,7 +189,15 @@ def _clip(d, **kw):
     return CLIPTextEncoder(d, kw.get("clip_path"), freeze=kw.get("freeze_pretrained", True))
 
 
-IMAGE_BACKBONES = {"cnn": _cnn, "dinov2": _dinov2}
+def _dual(d, **kw):
+    from activegeo.models.reid import DualEncoder  # reid builds on this module's blocks
+
+    return DualEncoder(d, tuple(kw.get("cnn_widths", (16, 32, 48))), kw.get("cnn_extra_blocks", 1),
+                       kw.get("reid_dim", 64), tuple(kw.get("reid_widths", (48, 96, 128))),
+                       kw.get("reid_extra_blocks", 2))
+
+
+IMAGE_BACKBONES = {"cnn": _cnn, "dinov2": _dinov2, "dual": _dual}
 TEXT_BACKBONES = {"words": _words, "clip": _clip}
 
 

@@ -19,6 +19,7 @@ from safetensors.torch import load_file, save_file
 
 from activegeo.utils.errors import UserError
 from activegeo.utils.io import atomic_path
+from activegeo.utils.precision import autocast
 
 
 @dataclass
@@ -46,11 +47,13 @@ class FeatureCache:
     """
 
     def __init__(self, localizer, dataset, device, disk_dir: str | Path | None = None,
-                 batch_size: int = 128, max_in_memory: int | None = None):
+                 batch_size: int = 128, max_in_memory: int | None = None, precision: str = "fp32"):
         self.loc, self.dataset, self.device = localizer, dataset, torch.device(device)
-        self.batch_size = batch_size
+        self.batch_size, self.precision = batch_size, precision
         self.key = localizer.encoder_hash()
-        self.disk = Path(disk_dir) / self.key[:16] if disk_dir is not None else None
+        # features encoded under autocast differ from fp32 ones: they never share a file
+        folder = self.key[:16] + ("" if precision == "fp32" else f"-{precision}")
+        self.disk = Path(disk_dir) / folder if disk_dir is not None else None
         self.max_in_memory = max_in_memory
         self._mem: OrderedDict[str, SceneFeatures] = OrderedDict()
 
@@ -73,8 +76,9 @@ class FeatureCache:
 
     # --- encoding ------------------------------------------------------------------------
     def _run(self, encode, images: list[np.ndarray]) -> torch.Tensor:
-        chunks = [encode(images_to_tensor(images[i:i + self.batch_size], self.device))
-                  for i in range(0, len(images), self.batch_size)]
+        with autocast(self.precision, self.device):  # stored as float32 whatever the precision
+            chunks = [encode(images_to_tensor(images[i:i + self.batch_size], self.device)).float()
+                      for i in range(0, len(images), self.batch_size)]
         return torch.cat(chunks)
 
     @torch.no_grad()

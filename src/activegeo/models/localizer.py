@@ -13,6 +13,17 @@ on the grid instead of at random.
 
 Every satellite-side projection runs on the un-expanded satellite tokens: a batch of
 candidates that share a satellite may pass ``sat_tokens`` with batch 1.
+
+Explicit re-identification (ours, with the ``dual`` image encoder, ``reid_dim`` = e > 0):
+image tokens carry the frozen view-robust embeddings as e extra channels, ``(.., d + e)``.
+A grounding head points at the prompted target's cell in the first view (trained by
+cross-entropy in stage 0); the embedding there is the target's.  Q then carries one more
+token, the *target slot* (its first e channels: the sum of the target's unit embeddings
+found so far).  Each later view is searched for it (cosine / ``REID_TAU``): that heat map
+biases Attn_mv's attention, and the best match's embedding is added to the slot.  The
+satellite cells are scored against the slot the same way and the scores join ``sat_attn``,
+so every view votes for the target's satellite cell.  Q is ``(B, P + 1, d)`` then; the
+engine and trainers never look inside Q.
 """
 
 from __future__ import annotations
@@ -21,6 +32,7 @@ import hashlib
 import math
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from activegeo.models.backbones import build_image_encoder, build_text_encoder
@@ -55,7 +67,10 @@ class Attention(nn.Module):
         b, n, d = x.shape
         return x.view(b, n, self.heads, d // self.heads).transpose(1, 2)
 
-    def forward(self, x, kv, key_pad=None, heat=None, k_heat=None, v_heat=None, kv_index=None):
+    def forward(self, x, kv, key_pad=None, heat=None, k_heat=None, v_heat=None, kv_index=None,
+                need_weights: bool = False, bias=None):
+        """-> (B, Lq, d), or with ``need_weights`` also the attention (B, Lq, Lk) averaged over heads.
+        ``bias`` (B, Lk) is added to every head's and query's logits."""
         h, dh = self.heads, x.shape[-1] // self.heads
         q = self._split(self.q(x)) / math.sqrt(dh)  # (B, h, Lq, dh)
         k, v = self._split(self.k(kv)), self._split(self.v(kv))  # (Bk, h, Lk, dh)
@@ -65,13 +80,16 @@ class Attention(nn.Module):
         logits = torch.einsum("bhqd,hkd->bhqk", q, k[0]) if shared else q @ k.transpose(-1, -2)
         if heat is not None:
             logits = logits + (q @ k_heat.view(h, dh, 1)) * heat[:, None, None, :]
+        if bias is not None:
+            logits = logits + bias[:, None, None, :].to(logits.dtype)
         if key_pad is not None:
             logits = logits.masked_fill(key_pad[:, None, None, :], float("-inf"))
         p = torch.softmax(logits, dim=-1)
         out = torch.einsum("bhqk,hkd->bhqd", p, v[0]) if shared else p @ v
         if heat is not None:
             out = out + (p @ heat[:, None, :, None]) * v_heat.view(1, h, 1, dh)
-        return self.o(out.transpose(1, 2).reshape(x.shape))
+        out = self.o(out.transpose(1, 2).reshape(x.shape))
+        return (out, p.mean(1)) if need_weights else out
 
 
 def _ffn(d: int, hidden: int) -> nn.Sequential:
@@ -88,9 +106,14 @@ class CrossBlock(nn.Module):
         self.ffn = _ffn(d, ffn)
         self.norm2 = nn.LayerNorm(d)
 
-    def forward(self, x, kv, key_pad=None, kv_index=None):
-        x = self.norm1(x + self.attn(x, kv, key_pad, kv_index=kv_index))
-        return self.norm2(x + self.ffn(x))
+    def forward(self, x, kv, key_pad=None, kv_index=None, need_weights: bool = False, bias=None):
+        """With ``need_weights`` -> (x, attention (B, L, Lk) averaged over heads); ``bias``
+        (B, Lk) is added to the attention logits."""
+        a = self.attn(x, kv, key_pad, kv_index=kv_index, need_weights=need_weights, bias=bias)
+        a, weights = a if need_weights else (a, None)
+        x = self.norm1(x + a)
+        x = self.norm2(x + self.ffn(x))
+        return (x, weights) if need_weights else x
 
 
 class DecoderLayer(nn.Module):
@@ -112,6 +135,9 @@ class DecoderLayer(nn.Module):
         h = self.norms[0](h + self.self_attn(h, ctx, pad))
         h = self.norms[1](h + self.cross_attn(h, sat, None, heat, self.k_heat, self.v_heat, sat_index))
         return self.norms[2](h + self.ffn(h))
+
+
+REID_TAU = 0.1  # the encoder's InfoNCE temperature: cosine / tau are its calibrated logits
 
 
 def masked_mean(tokens: torch.Tensor, pad: torch.Tensor) -> torch.Tensor:
@@ -154,11 +180,20 @@ class Localizer(nn.Module):
         decoder_layers: int,
         sat_grid: tuple[int, int],
         reuse_init_for_mv: bool = False,
+        reid_dim: int = 0,
     ):
         super().__init__()
         self.uav_encoder, self.sat_encoder, self.prompt_encoder = uav_encoder, sat_encoder, prompt_encoder
         self.d, self.num_queries, self.sat_grid = d, num_queries, tuple(sat_grid)
         self.reuse_init_for_mv = reuse_init_for_mv
+        self.reid_dim = reid_dim
+        if reid_dim:
+            if reid_dim > d:
+                raise ValueError(f"reid_dim={reid_dim} must not exceed d={d} (the target slot is a d-token)")
+            self.ground_q, self.ground_k = nn.Linear(d, d), nn.Linear(d, d)
+            # how much the re-identification scores weigh in Attn_mv and on the satellite
+            self.reid_view_weight = nn.Parameter(torch.tensor(1.0))
+            self.reid_sat_weight = nn.Parameter(torch.tensor(1.0))
         self.attn_init = CrossBlock(d, heads, ffn)
         self.attn_mv = CrossBlock(d, heads, ffn)
         self.attn_sat = CrossBlock(d, heads, ffn)
@@ -188,16 +223,77 @@ class Localizer(nn.Module):
         """PromptBatch -> tokens (B, P, d), pad (B, P) True = padding."""
         return self.prompt_encoder(prompt)
 
-    # --- query state -----------------------------------------------------------------
-    def init_query(self, prompt_tokens, prompt_pad, view_tokens) -> torch.Tensor:
-        """Attn_init: prompt tokens (B, P, d) attend to the first view (B, N, d) -> Q_1 (B, P, d)."""
-        q = self.attn_init(prompt_tokens, view_tokens)
-        return q.masked_fill(prompt_pad[..., None], 0.0)
+    # --- re-identification helpers ----------------------------------------------------
+    def _split(self, tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Image tokens (.., d + e) -> (the d model channels, the e re-id channels or None)."""
+        if not self.reid_dim:
+            return tokens, None
+        return tokens[..., : self.d], tokens[..., self.d:]
 
-    def update_query(self, q, prompt_pad, view_tokens) -> torch.Tensor:
-        """Attn_mv (Attn_init in the reuse ablation): Q_{t-1} (B, P, d) + view (B, N, d) -> Q_t."""
+    def _slot(self, q: torch.Tensor, prompt_pad: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Q -> (the prompt-query tokens (B, P, d), the unit target embedding (B, e) or None)."""
+        p = prompt_pad.shape[1]
+        if not self.reid_dim:
+            return q, None
+        return q[:, :p], F.normalize(q[:, p, : self.reid_dim].float(), dim=-1)
+
+    def _with_slot(self, q: torch.Tensor, acc: torch.Tensor) -> torch.Tensor:
+        slot = torch.zeros(q.shape[0], 1, self.d, dtype=q.dtype, device=q.device)
+        slot[:, 0, : self.reid_dim] = acc.to(q.dtype)
+        return torch.cat([q, slot], dim=1)
+
+    def ground(self, prompt_tokens, prompt_pad, view_tokens) -> torch.Tensor:
+        """Grounding logits (B, N): which cell of the prompt's own view shows the target."""
+        pooled = self.ground_q(masked_mean(prompt_tokens, prompt_pad))
+        return (self.ground_k(view_tokens) @ pooled[..., None])[..., 0] / math.sqrt(self.d)
+
+    @staticmethod
+    def _match(emb: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """Re-id logits: embeddings (B, N, e) against unit targets (B, e) -> (B, N)."""
+        with torch.autocast(emb.device.type, enabled=False):
+            return (emb.float() @ target.float()[..., None])[..., 0] / REID_TAU
+
+    # --- query state -----------------------------------------------------------------
+    def init_query(self, prompt_tokens, prompt_pad, view_tokens, need_grounding: bool = False):
+        """Attn_init: prompt tokens (B, P, d) attend to the first view (B, N, d [+ e]) -> Q_1
+        (B, P, d), or (B, P + 1, d) with the target slot (re-id).  With ``need_grounding``
+        -> (Q_1, grounding logits (B, N) or None)."""
+        view, emb = self._split(view_tokens)
+        q = self.attn_init(prompt_tokens, view).masked_fill(prompt_pad[..., None], 0.0)
+        logits = None
+        if emb is not None:
+            logits = self.ground(prompt_tokens, prompt_pad, view)
+            pointer = torch.softmax(logits.float(), dim=-1)
+            target = F.normalize((pointer[:, None, :] @ emb.float())[:, 0], dim=-1)  # (B, e)
+            q = self._with_slot(q, target)
+        return (q, logits) if need_grounding else q
+
+    def update_query(self, q, prompt_pad, view_tokens, need_weights: bool = False):
+        """Attn_mv (Attn_init in the reuse ablation): Q_{t-1} + view (B, N, d [+ e]) -> Q_t.
+
+        With re-id, the view is first searched for the target slot's embedding; the log of
+        that match biases Attn_mv, and the matched embedding joins the slot.  With
+        ``need_weights`` -> (Q_t, view_attn (B, N)): the attention over the view's cells,
+        averaged over heads and the real prompt tokens (where the model looks for the target)."""
         block = self.attn_init if self.reuse_init_for_mv else self.attn_mv
-        return block(q, view_tokens).masked_fill(prompt_pad[..., None], 0.0)
+        view, emb = self._split(view_tokens)
+        qp, target = self._slot(q, prompt_pad)
+        bias = None
+        if emb is not None:
+            match = torch.log_softmax(self._match(emb, target), dim=-1)  # (B, N)
+            bias = self.reid_view_weight * match
+            found = F.normalize((match.exp()[:, None, :] @ emb.float())[:, 0], dim=-1)
+            acc = q[:, prompt_pad.shape[1], : self.reid_dim].float() + found
+        out = block(qp, view, need_weights=need_weights, bias=bias)
+        q_new, weights = out if need_weights else (out, None)
+        q_new = q_new.masked_fill(prompt_pad[..., None], 0.0)
+        if emb is not None:
+            q_new = self._with_slot(q_new, acc)
+        if not need_weights:
+            return q_new
+        keep = (~prompt_pad).to(weights.dtype)[..., None]  # (B, P, 1)
+        view_attn = (weights * keep).sum(1) / keep.sum(1).clamp(min=1.0)
+        return q_new, view_attn
 
     # --- prediction ------------------------------------------------------------------
     def decode(self, q, prompt_pad, sat_tokens, sat_index=None) -> dict:
@@ -209,14 +305,25 @@ class Localizer(nn.Module):
         and row b reads satellite ``sat_index[b]``: every satellite-side projection then runs
         once per satellite, not once per row (episodes of one scene share it)."""
         b, scale = q.shape[0], 1.0 / math.sqrt(self.d)
+        q, target = self._slot(q, prompt_pad)
+        sat_tokens, sat_emb = self._split(sat_tokens)
         qs = self.attn_sat(q, sat_tokens, kv_index=sat_index).masked_fill(prompt_pad[..., None], 0.0)
         pooled = self.heat_q(masked_mean(qs, prompt_pad))
         # matmul broadcasts a batch-1 satellite over the queries' batch
         sat_attn = (select_rows(self.heat_s(sat_tokens), sat_index) @ pooled[..., None])[..., 0] * scale
+        if target is not None:  # every view found so far votes for the target's satellite cell
+            # a batch-1 satellite broadcasts in the matmul like the learned scores above
+            match = self._match(select_rows(sat_emb, sat_index), target)
+            sat_attn = sat_attn + self.reid_sat_weight * torch.log_softmax(match, dim=-1)
         heat = torch.log1p(torch.softmax(sat_attn, dim=1) * sat_attn.shape[1])
         h = self.query_embed.expand(b, -1, -1)
         for layer in self.decoder:
             h = layer(h, qs, prompt_pad, sat_tokens, heat, sat_index)
+        with torch.autocast(h.device.type, enabled=False):  # boxes and scores in fp32 under any autocast
+            return self._boxes(h.float(), sat_tokens.float(), sat_attn.float(), sat_index, scale)
+
+    def _boxes(self, h, sat_tokens, sat_attn, sat_index, scale) -> dict:
+        """Object queries h (B, Nq, d) -> the ``decode`` outputs (see there)."""
         ref_logits = self.ref_q(h) @ select_rows(self.ref_s(sat_tokens), sat_index).transpose(1, 2) * scale
         ref = torch.softmax(ref_logits + sat_attn[:, None, :], dim=-1) @ self.cell_centres
         delta = self.box_head(h)
@@ -238,7 +345,7 @@ class Localizer(nn.Module):
         return row * gw + col
 
     def forward(self, sat_tokens, view_tokens, view_mask, prompt: PromptBatch,
-                first_and_last_only: bool = False) -> list[dict]:
+                first_and_last_only: bool = False, view_attn: bool = False) -> list[dict]:
         """Satellite tokens (B, Ns, d), view tokens (B, T, N, d), view_mask (B, T) True = real
         (step 0 must be real, real steps a prefix), prompt -> list over t of ``decode``
         outputs, each also holding ``query`` Q_t (B, P, d) and ``prompt_pad`` (B, P).  A
@@ -246,32 +353,53 @@ class Localizer(nn.Module):
 
         ``first_and_last_only`` decodes just Q_1 and each sample's last real Q (a list of 2,
         as if T were 2 with both steps real): what first + final supervision needs, and the
-        decoder is most of a training step's cost."""
+        decoder is most of a training step's cost.
+
+        ``view_attn``: the last output also holds ``view_attn`` (B, T, N), Attn_mv's attention
+        over each later view's cells (:meth:`update_query`; step 0 is zeros).  With re-id the
+        first output also holds ``grounding`` (B, N), the grounding head's logits."""
         tokens, pad = self.encode_prompt(prompt)
-        q = self.init_query(tokens, pad, view_tokens[:, 0])
+        q, grounding = self.init_query(tokens, pad, view_tokens[:, 0], need_grounding=True)
         outs = [{**self.decode(q, pad, sat_tokens), "query": q, "prompt_pad": pad}]
+        if grounding is not None:
+            outs[0]["grounding"] = grounding
+        attn = [torch.zeros(view_tokens.shape[:3:2], device=q.device)] if view_attn else None
         for t in range(1, view_tokens.shape[1]):
-            q_new = self.update_query(q, pad, view_tokens[:, t])
+            q_new = self.update_query(q, pad, view_tokens[:, t], need_weights=view_attn)
+            if view_attn:
+                q_new, a = q_new
+                attn.append(a.float())
             q = torch.where(view_mask[:, t, None, None], q_new, q)
             if not first_and_last_only:
                 outs.append({**self.decode(q, pad, sat_tokens), "query": q, "prompt_pad": pad})
         if first_and_last_only:
             outs.append({**self.decode(q, pad, sat_tokens), "query": q, "prompt_pad": pad})
+        if view_attn:
+            outs[-1]["view_attn"] = torch.stack(attn, dim=1)
         return outs
 
     @property
     def state_dim(self) -> int:
-        return self.d + 5
+        return self.d + (7 if self.reid_dim else 5)
 
     def state_embedding(self, q, prompt_pad, out) -> torch.Tensor:
-        """Policy input (B, d + 5), detached: pooled Q (d) + top box cxcywh (4) + its score (1)."""
+        """Policy input (B, state_dim), detached: pooled Q (d) + top box cxcywh (4) + its score
+        (1); with re-id also the top satellite cell's probability and the target slot's norm
+        (how much the views found so far agree)."""
         boxes, scores = top_box(out)
-        return torch.cat([masked_mean(q, prompt_pad), boxes, scores[:, None]], dim=1).detach()
+        qp, _ = self._slot(q, prompt_pad)
+        parts = [masked_mean(qp, prompt_pad), boxes, scores[:, None]]
+        if self.reid_dim:
+            parts += [torch.softmax(out["sat_attn"].float(), dim=1).amax(1, keepdim=True),
+                      q[:, prompt_pad.shape[1], : self.reid_dim].float().norm(dim=1, keepdim=True)]
+        return torch.cat([p.float() for p in parts], dim=1).detach()
 
     # --- training helpers ------------------------------------------------------------
     def frozen_in_multiview(self) -> list[nn.Module]:
-        """Modules frozen in stage 1: the encoders (image and prompt) and Attn_init."""
-        return [self.uav_encoder, self.sat_encoder, self.prompt_encoder, self.attn_init]
+        """Modules frozen in stage 1: the encoders (image and prompt), Attn_init and the
+        grounding head (with re-id)."""
+        grounding = [self.ground_q, self.ground_k] if self.reid_dim else []
+        return [self.uav_encoder, self.sat_encoder, self.prompt_encoder, self.attn_init, *grounding]
 
     def encoder_hash(self) -> str:
         """sha256 over the image encoders' weights: the feature cache key."""
@@ -297,6 +425,10 @@ DEFAULTS: dict = {
     "fourier_freqs": 8,
     "cnn_widths": [16, 32, 48],
     "cnn_extra_blocks": 1,
+    "reid_dim": 64,
+    "reid_widths": [48, 96, 128],
+    "reid_extra_blocks": 2,
+    "reid_encoder": None,
     "dinov2_path": None,
     "clip_path": None,
     "freeze_pretrained": True,
@@ -313,15 +445,17 @@ def build_localizer(**numbers) -> Localizer:
     cfg = {**DEFAULTS, **numbers}
     if cfg["architecture"] != "mopt":
         raise TypeError(f"build_localizer builds architecture 'mopt', not {cfg['architecture']!r}")
-    cfg["cnn_widths"] = list(cfg["cnn_widths"])
+    cfg["cnn_widths"], cfg["reid_widths"] = list(cfg["cnn_widths"]), list(cfg["reid_widths"])
     d = cfg["d"]
-    kw = {k: cfg[k] for k in ("cnn_widths", "cnn_extra_blocks", "dinov2_path", "clip_path",
+    kw = {k: cfg[k] for k in ("cnn_widths", "cnn_extra_blocks", "reid_dim", "reid_widths",
+                              "reid_extra_blocks", "dinov2_path", "clip_path",
                               "freeze_pretrained", "vocab_size", "text_layers", "heads", "max_text_len")}
     uav = build_image_encoder(cfg["image_backbone"], d, **kw)
     sat = build_image_encoder(cfg["image_backbone"], d, **kw)
     prompt = PromptEncoder(d, build_text_encoder(cfg["text_backbone"], d, **kw), cfg["fourier_freqs"])
     loc = Localizer(uav, sat, prompt, d=d, heads=cfg["heads"], ffn=cfg["ffn"],
                     num_queries=cfg["num_queries"], decoder_layers=cfg["decoder_layers"],
-                    sat_grid=sat.grid(cfg["sat_px"]), reuse_init_for_mv=cfg["reuse_init_for_mv"])
+                    sat_grid=sat.grid(cfg["sat_px"]), reuse_init_for_mv=cfg["reuse_init_for_mv"],
+                    reid_dim=cfg["reid_dim"] if cfg["image_backbone"] == "dual" else 0)
     loc.config = cfg
     return loc

@@ -155,3 +155,14 @@ def multiview_loss(outs: list[dict], target_boxes: torch.Tensor, view_mask: torc
     terms["centre"] = torch.stack(centre).mean()
     terms["loss"] = sum(weights[k] * terms[k] for k in ("det_first", "det_final", "pi", "centre"))
     return terms
+
+
+def reid_loss(view_attn: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
+    """Re-identification auxiliary (ours): view_attn (B, T, N) attention over each view's
+    cells (rows sum to 1), cells (B, T) long, the target's cell or -100 (no answer) ->
+    mean of -log attention at the answer over the steps that have one (0 if none)."""
+    keep = cells >= 0
+    if not keep.any():
+        return view_attn.sum() * 0.0
+    picked = view_attn[keep].gather(1, cells[keep][:, None])[:, 0]
+    return -torch.log(picked.clamp(min=1e-6)).mean()

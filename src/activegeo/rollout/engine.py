@@ -31,6 +31,7 @@ import torch
 
 from activegeo.geometry import boxes as bx
 from activegeo.models.localizer import top_box
+from activegeo.utils.precision import autocast, to_fp32
 
 MAX_OBSERVATIONS = 7
 STOP = 0
@@ -168,8 +169,10 @@ class EpisodeBatch:
         sat_px: int,
         max_obs: int = MAX_OBSERVATIONS,
         lookahead_chunk: int = 2048,
+        precision: str = "fp32",
     ):
         self.loc = localizer
+        self.precision = precision
         self.episodes = list(episodes)
         self.sat_px = sat_px
         self.max_obs = max_obs
@@ -202,14 +205,18 @@ class EpisodeBatch:
                 raise ValueError(f"episode {e.episode}: initial view {e.initial_view} outside 1..{M}")
         rows = torch.arange(B, device=dev)
         init = torch.tensor([e.initial_view for e in self.episodes], dtype=torch.long, device=dev)
-        with torch.no_grad():
-            self.Q = localizer.init_query(prompt_tokens.to(dev), self.pad, self._view_tokens(rows, init))
+        with torch.no_grad(), self._amp():
+            self.Q = localizer.init_query(prompt_tokens.to(dev), self.pad, self._view_tokens(rows, init)).float()
             self.state = torch.empty(0)
             self.boxes = torch.zeros(B, 4, dtype=torch.float64, device=dev)
             self.scores = torch.zeros(B, device=dev)
             self._decode(rows, init, first=True)
 
     # --- internals -----------------------------------------------------------------------
+    def _amp(self):
+        """The localizer's forward in the engine's precision; what leaves it is cast to fp32."""
+        return autocast(self.precision, self.sat.device)
+
     def _view_tokens(self, rows: torch.Tensor, view_ids: torch.Tensor) -> torch.Tensor:
         """(R,) rows, (R,) view ids -> (R, N, d) cached tokens of those views."""
         return torch.stack(
@@ -222,7 +229,8 @@ class EpisodeBatch:
         return xyxy, score
 
     def _decode(self, rows: torch.Tensor, view_ids: torch.Tensor, first: bool = False) -> None:
-        out = self.loc.decode(self.Q[rows], self.pad[rows], self.sat, sat_index=self.scene_idx[rows])
+        with self._amp():
+            out = to_fp32(self.loc.decode(self.Q[rows], self.pad[rows], self.sat, sat_index=self.scene_idx[rows]))
         xyxy, score = self._boxes_px(out)
         state = self.loc.state_embedding(self.Q[rows], self.pad[rows], out).detach()
         if first:
@@ -256,8 +264,10 @@ class EpisodeBatch:
                     p = in_scene[lo : lo + self.lookahead_chunk]
                     r = rows[p[:, 0]]
                     v = candidates[p[:, 0], p[:, 1]]
-                    q = self.loc.update_query(self.Q[r], self.pad[r], self._view_tokens(r, v))
-                    xyxy, _ = self._boxes_px(self.loc.decode(q, self.pad[r], self.sat[s : s + 1]))
+                    with self._amp():
+                        q = self.loc.update_query(self.Q[r], self.pad[r], self._view_tokens(r, v))
+                        out = to_fp32(self.loc.decode(q, self.pad[r], self.sat[s : s + 1]))
+                    xyxy, _ = self._boxes_px(out)
                     result[p[:, 0], p[:, 1]] = bx.iou(xyxy, self.gt[r])
         return result
 
@@ -267,7 +277,9 @@ class EpisodeBatch:
         if len(rows) == 0:
             return
         with torch.no_grad():
-            self.Q[rows] = self.loc.update_query(self.Q[rows], self.pad[rows], self._view_tokens(rows, view_ids))
+            with self._amp():
+                q = self.loc.update_query(self.Q[rows], self.pad[rows], self._view_tokens(rows, view_ids))
+            self.Q[rows] = q.float()
             self._decode(rows, view_ids)
 
     def settle(self) -> torch.Tensor:
@@ -351,15 +363,18 @@ def run_episodes(
     sat_px: int,
     max_obs: int = MAX_OBSERVATIONS,
     batch_size: int = 256,
+    precision: str = "fp32",
 ) -> list[EpisodeRecord]:
     """Run ``episodes`` (with ``prompt``, a PromptBatch with one row per episode; rows are
     taken with ``prompt.take``) to the end,
-    ``batch_size`` at a time (1 = one episode at a time), and return their records in order."""
+    ``batch_size`` at a time (1 = one episode at a time), and return their records in order.
+    ``precision`` (resolved: fp32, bf16, fp16) is the localizer's forward precision."""
     records: list[EpisodeRecord] = []
     for lo in range(0, len(episodes), batch_size):
         idx = list(range(lo, min(lo + batch_size, len(episodes))))
-        with torch.no_grad():
+        with torch.no_grad(), autocast(precision, next(localizer.parameters()).device):
             tokens, pad = localizer.encode_prompt(prompt.take(torch.as_tensor(idx)))
-        batch = EpisodeBatch(localizer, cache, [episodes[i] for i in idx], tokens, pad, sat_px, max_obs)
+        batch = EpisodeBatch(localizer, cache, [episodes[i] for i in idx], tokens.float(), pad, sat_px,
+                             max_obs, precision=precision)
         records.extend(batch.run(policy))
     return records

@@ -40,7 +40,7 @@ class DatasetPreset:
 PRESETS: dict[str, DatasetPreset] = {
     p.name: p for p in [
         DatasetPreset("tiny", {"train": 4, "val": 2, "test": 2, "zeroshot": 2}, 40, 48),
-        DatasetPreset("demo", {"train": 2000, "val": 100, "test": 40, "zeroshot": 400}, 64, 128),
+        DatasetPreset("demo", {"train": 2000, "val": 100, "test": 100, "zeroshot": 400}, 64, 128),
         DatasetPreset("paper", {"train": 598, "val": 60, "test": 100, "zeroshot": 858}, 128, 128),
         DatasetPreset("large", {"train": 5000, "val": 100, "test": 100, "zeroshot": 858}, 128, 128),
     ]

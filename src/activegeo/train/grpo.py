@@ -62,6 +62,7 @@ from activegeo.train.sft import (
     record_selection,
 )
 from activegeo.utils.errors import UserError
+from activegeo.utils.precision import resolve_precision
 from activegeo.utils.seeding import derive_seed, seed_everything
 
 
@@ -104,6 +105,8 @@ class GRPOConfig:
     val_max_episodes: int | None = None
     eval_batch: int = 256
     seed: int = 0
+    precision: str = "auto"
+    """The localizer's forward precision: fp32, bf16 or auto (bf16 where the hardware has fast bf16)."""
     resume: bool = False
 
 
@@ -146,7 +149,7 @@ class GroupSampler:
 
 
 def rollout(loc, cache, eset: EpisodeSet, rows: list[int], policy: ActionPolicy, group: int, seed: int,
-            iteration: int) -> list[EpisodeRecord]:
+            iteration: int, precision: str = "fp32") -> list[EpisodeRecord]:
     """``group`` sampled trajectories of each episode ``eset.specs[rows]``, in one engine batch
     (records ordered episode by episode)."""
     rep = [i for i in rows for _ in range(group)]
@@ -154,7 +157,7 @@ def rollout(loc, cache, eset: EpisodeSet, rows: list[int], policy: ActionPolicy,
         derive_seed(seed, "grpo-rollout", iteration, eset.specs[i].episode)) for i in rows}
     policy.eval()
     records = run_episodes(loc, cache, [eset.specs[i] for i in rep], eset.prompt.take(torch.tensor(rep)),
-                           GroupSampler(policy, gens), eset.sat_px, batch_size=len(rep))
+                           GroupSampler(policy, gens), eset.sat_px, batch_size=len(rep), precision=precision)
     policy.train()
     return records
 
@@ -266,25 +269,28 @@ def train_grpo(cfg: GRPOConfig, ctx: DistContext | None = None, progress: bool =
     sched = warmup_cosine(opt, cfg.warmup, total * cfg.update_passes)
     val = GeoDataset(cfg.data, "val")
     val_eps = select_episodes(val, cfg.val_max_episodes, cfg.seed)
-    val_cache = FeatureCache(loc, val, ctx.device)
+    precision = resolve_precision(cfg.precision, ctx.device)
+    val_cache = FeatureCache(loc, val, ctx.device, precision=precision)
     start, history = 0, []
     if found is not None:
         policy.load_state_dict(ActionPolicy.load(found[0]).state_dict())
         start, extra = load_training_state(found[0], opt, sched)
         history, sft_val = extra["history"], extra["sft_val"]
     else:
-        sft_val = closed_loop(loc, tok, val, val_eps, ref, cfg.val_prompt, val_cache, ctx, cfg.eval_batch)
+        sft_val = closed_loop(loc, tok, val, val_eps, ref, cfg.val_prompt, val_cache, ctx, cfg.eval_batch,
+                              precision)
     if ctx.is_main:
         run.mkdir(parents=True, exist_ok=True)
         save_config(run, dataclasses.asdict(cfg) | {"world_size": ctx.world_size, "sft_val": sft_val,
-                                                    "policy": dataclasses.asdict(policy.cfg)})
-    cache = FeatureCache(loc, train, ctx.device)
+                                                    "policy": dataclasses.asdict(policy.cfg),
+                                                    "precision_resolved": precision})
+    cache = FeatureCache(loc, train, ctx.device, precision=precision)
     logger = ScalarLogger(run, enabled=ctx.is_main)
     bar = tqdm(range(start, total), initial=start, total=total, desc="train grpo",
                disable=not (progress and ctx.is_main), dynamic_ncols=True)
     for it in bar:
         rows = _iteration_rows(len(eset.specs), cfg.episodes_per_batch, cfg.seed, it, iters_per_epoch, ctx)
-        records = rollout(loc, cache, eset, rows, policy, cfg.group, cfg.seed, it)
+        records = rollout(loc, cache, eset, rows, policy, cfg.group, cfg.seed, it, precision)
         batch = decision_batch(records, cfg.group, rewards, angles, ctx.device)
         scalars = update(policy, ref, batch, cfg, opt, sched, params, ctx, run, it * cfg.update_passes)
         scalars |= {"charts/reward_mean": float(batch["traj_return"].mean()),
@@ -294,7 +300,8 @@ def train_grpo(cfg: GRPOConfig, ctx: DistContext | None = None, progress: bool =
         scalars = {k: float(ctx.all_reduce_mean(torch.tensor(v, dtype=torch.float64))) for k, v in scalars.items()}
         bar.set_postfix(reward=f"{scalars['charts/reward_mean']:.3f}", views=f"{scalars['charts/avg_views']:.2f}")
         if (it + 1) % cfg.val_every == 0 or it + 1 == total:
-            metrics = closed_loop(loc, tok, val, val_eps, policy, cfg.val_prompt, val_cache, ctx, cfg.eval_batch)
+            metrics = closed_loop(loc, tok, val, val_eps, policy, cfg.val_prompt, val_cache, ctx, cfg.eval_batch,
+                                  precision)
             history.append({"step": it + 1, **metrics})
             scalars |= {"val/miou": metrics["miou"], "val/avg_views": metrics["avg_views"],
                         "val/acc50": metrics["acc50"]}

@@ -26,9 +26,10 @@ from activegeo.models.augment import augment_batch
 from activegeo.models.baselines import kmeans_anchors, needs_anchors
 from activegeo.models.checkpoint import load_localizer, save_localizer
 from activegeo.models.feature_cache import FeatureCache
-from activegeo.models.losses import multiview_loss, single_view_loss
+from activegeo.models.losses import multiview_loss, reid_loss, single_view_loss
 from activegeo.models.prompt_encoder import make_prompt_batch
 from activegeo.models.registry import architecture_of, build_model, is_multiview
+from activegeo.models.reid import point_cell
 from activegeo.models.tokenizer import WordTokenizer
 from activegeo.train.batches import (
     prompt_item,
@@ -53,6 +54,7 @@ from activegeo.train.common import (
 )
 from activegeo.utils.errors import UserError
 from activegeo.utils.io import read_json
+from activegeo.utils.precision import autocast, resolve_precision, to_fp32
 from activegeo.utils.seeding import seed_everything
 
 
@@ -95,10 +97,21 @@ class LocalizerTrainConfig:
     to read a view) instead of the base's untrained Attn_mv."""
     max_scenes: int | None = None
     """Multiview: train on at most this many training scenes (bounds the feature cache)."""
+    aux_ground: float = 1.0
+    """Stage single with re-id (``image_backbone=dual``): weight of the grounding head's
+    cross-entropy against the target's cell in the prompt's own view (ours)."""
+    aux_reid: float = 0.0
+    """Multiview: weight of the re-identification auxiliary (ours): Attn_mv's attention over
+    each later view is trained by cross-entropy to point at the target's cell there."""
+    precision: str = "auto"
+    """fp32, bf16 or auto (bf16 autocast where the hardware has fast bf16 units)."""
     model: dict = field(default_factory=dict)
     """Localizer builder settings (stage single; see models.localizer.DEFAULTS)."""
     resume: bool = False
 
+
+# the re-identification auxiliary's answer: the target's cell in a view that shows this much of it
+REID_MIN_VISIBILITY = 0.15
 
 # schedules per preset; the demo ones fit the 30-minute demo on 2 CPU cores
 SCHEDULES: dict[str, dict[str, dict]] = {
@@ -143,12 +156,18 @@ def _build_or_resume(cfg: LocalizerTrainConfig, train: GeoDataset, run: Path):
         tok = WordTokenizer.build(t.text for t in train.targets if t.text)
         # image sizes come from the data: prompts are normalized by them
         settings = {**cfg.model, **_image_sizes(train), "vocab_size": tok.vocab_size}
+        body = None
+        if settings.get("image_backbone") == "dual":
+            body, settings = _reid_settings(settings)
         if needs_anchors(settings) and "anchors" not in settings:
             settings["anchors"] = kmeans_anchors(_sat_box_sizes(train, settings["sat_px"]), seed=cfg.seed)
         try:
             loc = build_model(**settings)
         except TypeError as exc:  # an unknown --model setting
             raise UserError(str(exc)) from None
+        if body is not None:  # both sides start from the same frozen view-robust encoder
+            for side in (loc.uav_encoder, loc.sat_encoder):
+                side.reid.load_state_dict(body.state_dict())
         return loc, tok, None
     if not cfg.init:
         raise UserError("stage multiview needs --init: the single-view run to start from")
@@ -159,6 +178,18 @@ def _build_or_resume(cfg: LocalizerTrainConfig, train: GeoDataset, run: Path):
     if cfg.mv_from_init:
         loc.attn_mv.load_state_dict(loc.attn_init.state_dict())
     return loc, tok, None
+
+
+def _reid_settings(settings: dict):
+    """The trained encoder named by ``reid_encoder`` and the settings with its shape numbers."""
+    from activegeo.train.encoder import load_trained_encoder
+
+    if not settings.get("reid_encoder"):
+        raise UserError("image_backbone=dual needs --model reid_encoder=RUN (an `activegeo train "
+                        "encoder` run folder)")
+    body, numbers = load_trained_encoder(settings["reid_encoder"])
+    return body, {**settings, "reid_dim": numbers["dim"], "reid_widths": list(numbers["widths"]),
+                  "reid_extra_blocks": numbers["extra_blocks"]}
 
 
 def _sat_box_sizes(ds: GeoDataset, sat_px: int) -> np.ndarray:
@@ -176,6 +207,9 @@ def _image_sizes(ds: GeoDataset) -> dict:
 def _trainable(loc, stage: str, reuse_init: bool) -> list[torch.nn.Parameter]:
     for p in loc.parameters():
         p.requires_grad_(True)
+    for module in loc.modules():  # e.g. the frozen view-robust encoder: no stage trains it
+        if getattr(module, "always_frozen", False):
+            module.requires_grad_(False)
     if stage == "multiview":
         for module in loc.frozen_in_multiview():
             for p in module.parameters():
@@ -186,7 +220,7 @@ def _trainable(loc, stage: str, reuse_init: bool) -> list[torch.nn.Parameter]:
     return [p for p in loc.parameters() if p.requires_grad]
 
 
-def _single_step(cfg, loc, model, samples, tok, step, ctx, g_aug):
+def _single_step(cfg, loc, model, samples, tok, step, ctx, g_aug, precision):
     batch = single_view_batch(samples, cfg.batch_size, cfg.seed, step, ctx.rank)
     sats, targets = batch.satellites, batch.targets
     items = batch.items
@@ -197,17 +231,23 @@ def _single_step(cfg, loc, model, samples, tok, step, ctx, g_aug):
     # the baselines are point-prompt methods (Table 1(a)); MoPT trains on random prompt subsets
     subsets = batch.subsets if is_multiview(loc) else [frozenset("P")] * len(items)
     prompt = make_prompt_batch(items, batch.views.shape[-1], tok, subsets).to(dev)
-    sat_tokens = loc.encode_satellite(sats.to(dev))
-    view_tokens = loc.encode_views(batch.views.to(dev))[:, None]
-    mask = torch.ones(view_tokens.shape[:2], dtype=torch.bool, device=dev)
-    out = model(sat_tokens, view_tokens, mask, prompt)[0]
+    with autocast(precision, dev):
+        sat_tokens = loc.encode_satellite(sats.to(dev))
+        view_tokens = loc.encode_views(batch.views.to(dev))[:, None]
+        mask = torch.ones(view_tokens.shape[:2], dtype=torch.bool, device=dev)
+        out = to_fp32(model(sat_tokens, view_tokens, mask, prompt)[0])
     if not is_multiview(loc):  # a baseline trains with its own published loss
         return loc.single_view_loss(out, targets.to(dev), aux_centre=cfg.aux_centre)
-    return single_view_loss(out, targets.to(dev), loc.sat_grid,
-                            weights={"centre": 1.0 if cfg.aux_centre else 0.0})
+    terms = single_view_loss(out, targets.to(dev), loc.sat_grid, weights={"centre": 1.0 if cfg.aux_centre else 0.0})
+    if "grounding" in out and cfg.aux_ground > 0:
+        px, grid = batch.views.shape[-1], loc.uav_encoder.grid(batch.views.shape[-1])
+        cells = torch.tensor([point_cell(it["point"], px, grid) for it in items], device=dev)
+        terms["ground"] = torch.nn.functional.cross_entropy(out["grounding"], cells)
+        terms["loss"] = terms["loss"] + cfg.aux_ground * terms["ground"]
+    return terms
 
 
-def _multiview_step(cfg, loc, model, samples, tok, cache, step, ctx):
+def _multiview_step(cfg, loc, model, samples, tok, cache, step, ctx, precision):
     trajs, g = sample_trajectories(samples, cfg.batch_size, cfg.min_obs, cfg.max_obs, cfg.seed,
                                    step, ctx.rank)
     ds, dev = samples.ds, ctx.device
@@ -217,26 +257,37 @@ def _multiview_step(cfg, loc, model, samples, tok, cache, step, ctx):
     views = torch.zeros(len(trajs), T, n, d, device=dev)
     mask = torch.zeros(len(trajs), T, dtype=torch.bool, device=dev)
     items, targets = [], []
+    reid_cells = torch.full((len(trajs), T), -100, dtype=torch.long)  # -100: no answer (ignored)
     for i, (traj, f) in enumerate(zip(trajs, feats, strict=True)):
         ids = torch.tensor(traj.views) - 1
         views[i, : len(ids)] = f.views[ids].to(dev)
         mask[i, : len(ids)] = True
         t = ds.target(traj.scene, traj.target)
         items.append(prompt_item(t, traj.views[0], loc.config["uav_px"]))
+        for j, v in enumerate(traj.views[1:], start=1):
+            if t.points[v - 1] is not None and t.visibility[v - 1] >= REID_MIN_VISIBILITY:
+                reid_cells[i, j] = point_cell(t.points[v - 1], loc.config["uav_px"],
+                                              loc.uav_encoder.grid(loc.config["uav_px"]))
         sat_px = loc.config["sat_px"]
         x0, y0, x1, y1 = (float(v) / sat_px for v in t.sat_box)
         targets.append([(x0 + x1) / 2, (y0 + y1) / 2, x1 - x0, y1 - y0])
     subsets = random_subsets(len(trajs), g, [bool(it["text"]) for it in items])
     prompt = make_prompt_batch(items, loc.config["uav_px"], tok, subsets).to(dev)
     sat = torch.stack([f.sat for f in feats]).to(dev)
-    outs = model(sat, views, mask, prompt, first_and_last_only=not cfg.every_step)
+    with autocast(precision, dev):
+        outs = to_fp32(model(sat, views, mask, prompt, first_and_last_only=not cfg.every_step,
+                             view_attn=cfg.aux_reid > 0))
     if not cfg.every_step:  # outs = [step 1, each sample's last step]
         mask = torch.ones(len(trajs), 2, dtype=torch.bool, device=dev)
     w_s, w_m, w_r = cfg.pi_weights
-    return multiview_loss(outs, torch.tensor(targets, device=dev), mask, loc.sat_grid,
-                          weights={"centre": 1.0 if cfg.aux_centre else 0.0},
-                          every_step=cfg.every_step, use_pi=cfg.use_pi, tau=cfg.tau,
-                          w_s=w_s, w_m=w_m, w_r=w_r)
+    terms = multiview_loss(outs, torch.tensor(targets, device=dev), mask, loc.sat_grid,
+                           weights={"centre": 1.0 if cfg.aux_centre else 0.0},
+                           every_step=cfg.every_step, use_pi=cfg.use_pi, tau=cfg.tau,
+                           w_s=w_s, w_m=w_m, w_r=w_r)
+    if cfg.aux_reid > 0:
+        terms["reid"] = reid_loss(outs[-1]["view_attn"], reid_cells.to(dev))
+        terms["loss"] = terms["loss"] + cfg.aux_reid * terms["reid"]
+    return terms
 
 
 def train_localizer(cfg: LocalizerTrainConfig, ctx: DistContext | None = None, progress: bool = True) -> Path:
@@ -250,6 +301,7 @@ def train_localizer(cfg: LocalizerTrainConfig, ctx: DistContext | None = None, p
         return run  # finished earlier: nothing to do
     if found is not None and not cfg.resume:
         raise UserError("run folder already holds a checkpoint; pass --resume or pick another --out", run)
+    precision = resolve_precision(cfg.precision, ctx.device)
     seed_everything(cfg.seed + ctx.rank)
     train = GeoDataset(cfg.data, "train")
     samples = TargetViewDataset(train)
@@ -267,13 +319,14 @@ def train_localizer(cfg: LocalizerTrainConfig, ctx: DistContext | None = None, p
         start, _ = load_training_state(resumed_from, opt, sched)
     if ctx.is_main:
         run.mkdir(parents=True, exist_ok=True)
-        save_config(run, dataclasses.asdict(cfg) | {"world_size": ctx.world_size, "model_resolved": loc.config})
+        save_config(run, dataclasses.asdict(cfg) | {"world_size": ctx.world_size, "model_resolved": loc.config,
+                                                    "precision_resolved": precision})
     cache = None
     if cfg.stage == "multiview":
         scenes = train.scenes[: cfg.max_scenes] if cfg.max_scenes else train.scenes
         keep = set(scenes)
         samples.samples = [s for s in samples.samples if s[0] in keep]
-        cache = FeatureCache(loc, train, ctx.device)
+        cache = FeatureCache(loc, train, ctx.device, precision=precision)
     g_aug = torch.Generator().manual_seed(cfg.seed * 1000 + ctx.rank)
     logger = ScalarLogger(run, enabled=ctx.is_main)
     bar = tqdm(range(start, cfg.steps), initial=start, total=cfg.steps, disable=not (progress and ctx.is_main),
@@ -282,9 +335,9 @@ def train_localizer(cfg: LocalizerTrainConfig, ctx: DistContext | None = None, p
     for step in bar:
         g_aug.manual_seed(cfg.seed * 1_000_003 + step * 7919 + ctx.rank)
         if cfg.stage == "single":
-            terms = _single_step(cfg, loc, model, samples, tok, step, ctx, g_aug)
+            terms = _single_step(cfg, loc, model, samples, tok, step, ctx, g_aug, precision)
         else:
-            terms = _multiview_step(cfg, loc, model, samples, tok, cache, step, ctx)
+            terms = _multiview_step(cfg, loc, model, samples, tok, cache, step, ctx, precision)
         check_finite(terms["loss"], step, run)
         opt.zero_grad(set_to_none=True)
         terms["loss"].backward()

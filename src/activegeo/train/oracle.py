@@ -55,6 +55,7 @@ from activegeo.train.common import (
 from activegeo.train.localizer import load_trained_localizer
 from activegeo.utils.errors import UserError
 from activegeo.utils.io import atomic_path, atomic_write_json, read_json
+from activegeo.utils.precision import resolve_precision
 from activegeo.utils.seeding import derive_seed
 
 TRAJ_FILE, META_FILE, METRICS_FILE = "trajectories.safetensors", "trajectories.json", "metrics.json"
@@ -84,6 +85,8 @@ class OracleConfig:
     seed: int = 0
     chunk: int = 256
     """Episodes per resumable chunk (and per engine batch)."""
+    precision: str = "auto"
+    """The localizer's forward precision: fp32, bf16 or auto (bf16 where the hardware has fast bf16)."""
 
 
 # episode bounds per preset; the demo ones fit the demo's ~8 minutes of policy training
@@ -246,15 +249,18 @@ def _merge(chunks: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
 
 
 # --- the run -----------------------------------------------------------------------------
-def _run_config(cfg: OracleConfig) -> dict:
-    return dataclasses.asdict(cfg) | {"localizer_sha256": localizer_identity(cfg.localizer)}
+def _run_config(cfg: OracleConfig, device) -> dict:
+    """What makes two runs' trajectories the same: the settings, the localizer's weights and
+    the precision it runs in."""
+    return dataclasses.asdict(cfg) | {"localizer_sha256": localizer_identity(cfg.localizer),
+                                      "precision_resolved": resolve_precision(cfg.precision, device)}
 
 
 def run_oracle(cfg: OracleConfig, ctx: DistContext | None = None, progress: bool = True) -> dict:
     """Write (or finish) the oracle trajectories of ``cfg``; returns the summary dict."""
     ctx = ctx or init_distributed()
     out = Path(cfg.out)
-    resolved = _run_config(cfg)
+    resolved = _run_config(cfg, ctx.device)
     if (out / CONFIG_FILE).is_file():
         before = {k: v for k, v in read_json(out / CONFIG_FILE).items() if k != "world_size"}
         if before != {k: v for k, v in resolved.items()}:
@@ -265,11 +271,12 @@ def run_oracle(cfg: OracleConfig, ctx: DistContext | None = None, progress: bool
     loc, tok, _ = load_trained_localizer(cfg.localizer, device=ctx.device)
     ds = GeoDataset(cfg.data, cfg.split)
     eset = episode_set(ds, tok, select_episodes(ds, cfg.max_episodes, cfg.seed), cfg.prompt, cfg.seed)
+    precision = resolved["precision_resolved"]
     if ctx.is_main:
         out.mkdir(parents=True, exist_ok=True)
         save_config(out, resolved | {"world_size": ctx.world_size})
     ctx.barrier()
-    cache = FeatureCache(loc, ds, ctx.device)
+    cache = FeatureCache(loc, ds, ctx.device, precision=precision)
     oracle = OraclePolicy(cfg.stop_iou, cfg.min_gain)
     n_chunks = -(-len(eset.specs) // cfg.chunk)
     chunk_dir = out / "chunks"
@@ -282,7 +289,7 @@ def run_oracle(cfg: OracleConfig, ctx: DistContext | None = None, progress: bool
             continue
         lo, hi = c * cfg.chunk, min((c + 1) * cfg.chunk, len(eset.specs))
         records = run_episodes(loc, cache, eset.specs[lo:hi], eset.prompt.take(torch.arange(lo, hi)),
-                               oracle, eset.sat_px, cfg.max_obs, batch_size=cfg.chunk)
+                               oracle, eset.sat_px, cfg.max_obs, batch_size=cfg.chunk, precision=precision)
         save_tensors(path, records_to_tensors(records, lo, cfg.max_obs))
     ctx.barrier()
     if ctx.is_main:

@@ -55,6 +55,7 @@ from activegeo.train.oracle import (
 )
 from activegeo.utils.errors import UserError
 from activegeo.utils.io import atomic_write_json, read_json
+from activegeo.utils.precision import resolve_precision
 from activegeo.utils.seeding import derive_seed, seed_everything
 
 BEST_DIR = "best"
@@ -93,6 +94,8 @@ class SFTConfig:
     """Bound the val episodes (whole scenes in a seeded order)."""
     eval_batch: int = 256
     seed: int = 0
+    precision: str = "auto"
+    """The localizer's forward precision: fp32, bf16 or auto (bf16 where the hardware has fast bf16)."""
     resume: bool = False
 
 
@@ -128,7 +131,7 @@ def average_gradients(params: list[torch.nn.Parameter], ctx: DistContext) -> Non
 
 
 def closed_loop(loc, tok, ds: GeoDataset, episodes: list[Episode], policy: ActionPolicy, prompt: str,
-                cache: FeatureCache, ctx: DistContext, batch_size: int = 256) -> dict:
+                cache: FeatureCache, ctx: DistContext, batch_size: int = 256, precision: str = "fp32") -> dict:
     """Greedy ``policy`` through :func:`activegeo.eval.run.evaluate` on ``episodes`` ->
     ``{episodes, miou, acc25, acc50, avg_views}``; under torchrun each rank runs every
     world_size-th episode and the sums are all-reduced."""
@@ -139,7 +142,7 @@ def closed_loop(loc, tok, ds: GeoDataset, episodes: list[Episode], policy: Actio
         was_training = policy.training
         policy.eval()
         metrics, _ = evaluate(loc, tok, ds, LearnedPolicy(policy, greedy=True), prompt, cache, batch_size,
-                              episodes=mine)
+                              episodes=mine, precision=precision)
         policy.train(was_training)
         n = metrics["episodes"]
         sums = torch.tensor([metrics[k] * n for k in keys] + [n], dtype=torch.float64)
@@ -244,14 +247,16 @@ def train_sft(cfg: SFTConfig, ctx: DistContext | None = None, progress: bool = T
         policy.load_state_dict(ActionPolicy.load(found[0]).state_dict())
         start, extra = load_training_state(found[0], opt, sched)
         history = extra["history"]
+    precision = resolve_precision(cfg.precision, ctx.device)
     if ctx.is_main:
         run.mkdir(parents=True, exist_ok=True)
         save_config(run, dataclasses.asdict(cfg) | {"world_size": ctx.world_size,
                                                     "policy": dataclasses.asdict(policy.cfg),
-                                                    "continue_weight": continue_weight})
+                                                    "continue_weight": continue_weight,
+                                                    "precision_resolved": precision})
     val = GeoDataset(cfg.data, "val")
     val_eps = select_episodes(val, cfg.val_max_episodes, cfg.seed)
-    cache = FeatureCache(loc, val, ctx.device)
+    cache = FeatureCache(loc, val, ctx.device, precision=precision)
     logger = ScalarLogger(run, enabled=ctx.is_main)
     bar = tqdm(range(start, cfg.epochs), initial=start, total=cfg.epochs, desc="train sft",
                disable=not (progress and ctx.is_main), dynamic_ncols=True)
@@ -272,7 +277,8 @@ def train_sft(cfg: SFTConfig, ctx: DistContext | None = None, progress: bool = T
             sched.step()
             sums += torch.tensor([float(loss.detach()), terms["bce"], terms["ce"]], dtype=torch.float64)
         sums = ctx.all_reduce_mean(sums / steps_per_epoch)
-        metrics = closed_loop(loc, tok, val, val_eps, policy, cfg.val_prompt, cache, ctx, cfg.eval_batch)
+        metrics = closed_loop(loc, tok, val, val_eps, policy, cfg.val_prompt, cache, ctx, cfg.eval_batch,
+                              precision)
         history.append({"step": epoch + 1, **metrics})
         logger.log(epoch + 1, {"losses/loss": sums[0], "losses/stop_bce": sums[1], "losses/view_ce": sums[2],
                                "val/miou": metrics["miou"], "val/avg_views": metrics["avg_views"],

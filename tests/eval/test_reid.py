@@ -1,0 +1,33 @@
+"""Re-identification probe pairs and scores."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from activegeo.data.dataset import GeoDataset
+from activegeo.eval.reid import chance_near, near, probe_pairs, score
+from activegeo.models.reid import point_cell
+
+
+def test_near_and_chance_hand_worked():
+    # 3x3 grid: cell 4 is the centre, every cell is within one of it; cell 0 and 8 are not near
+    assert near(np.array([0, 8, 2]), np.array([4, 0, 1]), 3).tolist() == [True, False, True]
+    # 3x3: rows have 2, 3, 2 cells within one -> (7/3)^2 / 9
+    assert abs(chance_near(3) - (7 / 3) ** 2 / 9) < 1e-12
+    s = score(np.array([1, 2]), np.array([1, 3]), 4)
+    assert s["top1"] == 0.5 and s["within1"] == 1.0 and s["chance_top1"] == 1 / 16
+
+
+def test_probe_pairs_answer_with_the_targets_cells(tiny_dataset):
+    ds = GeoDataset(tiny_dataset, "test")
+    pairs = probe_pairs(ds, 20, seed=3)
+    assert len(pairs) == 20
+    assert pairs == probe_pairs(ds, 20, seed=3)  # seeded
+    px = ds.load_view(pairs[0].scene, pairs[0].view_a).shape[1]
+    side = -(-px // 8)
+    for p in pairs:
+        t = ds.target(p.scene, p.target)
+        assert p.view_a != p.view_b
+        assert t.visibility[p.view_a - 1] >= 0.5 and t.visibility[p.view_b - 1] >= 0.5
+        assert p.cell_b == point_cell(t.points[p.view_b - 1], px, (side, side))
+        assert 0 <= p.azimuth_gap_deg <= 180

@@ -1,0 +1,113 @@
+"""The view-robust encoder trainer: its positives, its loss, resume, and that the localizer
+stages leave the encoder untouched."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from activegeo.data.dataset import GeoDataset, TargetViewDataset
+from activegeo.models.checkpoint import load_localizer
+from activegeo.models.reid import ReidBody, point_cell
+from activegeo.pipeline import merge_reid
+from activegeo.train import encoder as encoder_trainer
+from activegeo.train.common import model_dir
+from activegeo.train.encoder import (
+    CorrespondencePairs,
+    EncoderTrainConfig,
+    correspondence_loss,
+    load_trained_encoder,
+    schedule,
+    train_encoder,
+)
+from activegeo.train.localizer import LocalizerTrainConfig, train_localizer
+from activegeo.train.localizer import schedule as loc_schedule
+from activegeo.utils.errors import UserError
+
+
+@pytest.fixture(scope="module")
+def pairs(tiny_dataset):
+    return CorrespondencePairs(TargetViewDataset(GeoDataset(tiny_dataset, "train")), 0.5)
+
+
+def test_positives_are_the_same_object_and_not_its_look_alikes(pairs):
+    b = pairs.batch(6, seed=0, step=0)
+    assert b.views_a.shape[0] == b.sats.shape[0] == 6 and len(b.cells) == len(b.positives) >= 6
+    assert torch.equal(b.cells, pairs.batch(6, seed=0, step=0).cells)  # a pure function of the step
+    px, spx = b.views_a.shape[-1], b.sats.shape[-1]
+    gv, gs = (-(-px // 8),) * 2, (-(-spx // 8),) * 2
+    n_v, n_s = gv[0] * gv[1], gs[0] * gs[1]
+    lookalike_checked = 0
+    for (ca, cb, cs), (scene, tid, a, bv) in zip(b.cells.tolist(), b.positives, strict=True):
+        row = ca // n_v
+        assert cb // n_v == row and cs // n_s == row  # one row: one scene, one pair of views
+        t = pairs.ds.target(scene, tid)
+        assert t.visibility[a - 1] >= 0.5 and t.visibility[bv - 1] >= 0.5 and a != bv
+        assert ca % n_v == point_cell(t.points[a - 1], px, gv)  # the same object in view a ...
+        assert cb % n_v == point_cell(t.points[bv - 1], px, gv)  # ... in view b ...
+        own = point_cell(((t.sat_box[0] + t.sat_box[2]) / 2, (t.sat_box[1] + t.sat_box[3]) / 2), spx, gs)
+        assert cs % n_s == own  # ... and on the satellite
+        for box in t.lookalike_sat_boxes if t.lookalike_sat_boxes is not None else []:
+            cell = point_cell(((box[0] + box[2]) / 2, (box[1] + box[3]) / 2), spx, gs)
+            if cell != own:  # a look-alike elsewhere is one of the negatives, never the answer
+                assert cs % n_s != cell
+                lookalike_checked += 1
+    assert lookalike_checked > 0
+
+
+def test_correspondence_loss_goes_down_on_a_fixed_batch(pairs):
+    torch.manual_seed(0)
+    body = ReidBody(16, (8, 16, 16), 1)
+    opt = torch.optim.AdamW(body.parameters(), lr=3e-3)
+    batch = pairs.batch(8, seed=0, step=1)
+    losses = []
+    for _ in range(40):
+        terms = correspondence_loss(body, batch, tau=0.1)
+        opt.zero_grad()
+        terms["loss"].backward()
+        opt.step()
+        losses.append(terms["loss"].item())
+    assert losses[-1] < 0.7 * losses[0]
+
+
+def test_encoder_run_resumes_to_the_same_weights(tiny_dataset, tmp_path, monkeypatch):
+    settings = schedule("tiny") | {"precision": "fp32"}
+    train_encoder(EncoderTrainConfig(data=str(tiny_dataset), out=str(tmp_path / "a"), **settings),
+                  progress=False)
+    real_check = encoder_trainer.check_finite
+
+    def crash_at_13(loss, step, run):
+        if step == 13:
+            raise UserError("simulated crash", run)
+        real_check(loss, step, run)
+
+    monkeypatch.setattr(encoder_trainer, "check_finite", crash_at_13)
+    with pytest.raises(UserError, match="simulated crash"):
+        train_encoder(EncoderTrainConfig(data=str(tiny_dataset), out=str(tmp_path / "b"), **settings),
+                      progress=False)
+    monkeypatch.setattr(encoder_trainer, "check_finite", real_check)
+    train_encoder(EncoderTrainConfig(data=str(tiny_dataset), out=str(tmp_path / "b"), resume=True,
+                                     **settings), progress=False)
+    a, _ = load_trained_encoder(tmp_path / "a")
+    b, numbers = load_trained_encoder(tmp_path / "b")
+    assert numbers["dim"] == settings["dim"]
+    for (name, x), (_, y) in zip(a.state_dict().items(), b.state_dict().items(), strict=True):
+        assert torch.equal(x, y), name
+
+
+def test_stages_0_and_1_leave_the_encoder_bit_identical(tiny_dataset, tmp_path):
+    enc_run = train_encoder(EncoderTrainConfig(data=str(tiny_dataset), out=str(tmp_path / "enc"),
+                                               **{**schedule("tiny"), "steps": 4}), progress=False)
+    encoder, _ = load_trained_encoder(enc_run)
+    single = merge_reid(loc_schedule("tiny", "single"), "single") | {"steps": 4, "checkpoint_every": 4}
+    single["model"] = {**single["model"], "reid_encoder": str(enc_run)}
+    base = train_localizer(LocalizerTrainConfig(data=str(tiny_dataset), out=str(tmp_path / "base"),
+                                                **single), progress=False)
+    multi = merge_reid(loc_schedule("tiny", "multiview"), "multiview") | {"steps": 3, "checkpoint_every": 3}
+    mv = train_localizer(LocalizerTrainConfig(data=str(tiny_dataset), out=str(tmp_path / "mv"),
+                                              stage="multiview", init=str(base), **multi), progress=False)
+    for run in (base, mv):
+        loc, _, _ = load_localizer(model_dir(run))
+        for side in (loc.uav_encoder, loc.sat_encoder):
+            for name, t in encoder.state_dict().items():
+                assert torch.equal(side.reid.state_dict()[name], t), (run.name, name)
