@@ -148,7 +148,9 @@ class Stages:
         return step
 
     def grpo_rollout(self, precision: str):
-        self.loc.eval()
+        # rollouts and evaluations take no gradient (and FlopCounterMode's module tracker needs none)
+        self.loc.eval().requires_grad_(False)
+        self.policy.requires_grad_(False)
         specs, group = self.eval_specs[:8], 32
         rep = [i for i in range(len(specs)) for _ in range(group)]
         prompt = self.eval_prompt.take(torch.tensor(rep))
