@@ -47,6 +47,8 @@ class EpisodeSpec:
     """Viewpoint id 1..M of the prompted view."""
     gt_box: tuple[float, float, float, float] | None = None
     """Target box on the satellite, xyxy pixels; None when unknown (agent use)."""
+    target: int | None = None
+    """Target id within the scene (bookkeeping for the records; None when unknown)."""
 
 
 class Decision(NamedTuple):
@@ -116,6 +118,11 @@ class DecisionRecord:
 class EpisodeRecord:
     episode: int
     scene: str
+    target: int | None = None
+    gt_box: list[float] | None = None
+    """Ground-truth box, xyxy satellite pixels (None when unknown)."""
+    prompt: str | None = None
+    """Prompt parts the episode used, e.g. ``"P+B"`` (set by the caller that built the prompt)."""
     views: list[int] = field(default_factory=list)
     boxes: list[list[float]] = field(default_factory=list)
     """Prediction after every observation, xyxy satellite pixels."""
@@ -151,6 +158,11 @@ class EpisodeRecord:
         return row
 
 
+def _new_record(spec: EpisodeSpec) -> EpisodeRecord:
+    gt = None if spec.gt_box is None else [float(v) for v in spec.gt_box]
+    return EpisodeRecord(spec.episode, spec.scene, target=spec.target, gt_box=gt)
+
+
 class EpisodeBatch:
     """Live state of a batch of B episodes (rows), stepped together.
 
@@ -171,22 +183,16 @@ class EpisodeBatch:
         lookahead_chunk: int = 2048,
         precision: str = "fp32",
     ):
-        self.loc = localizer
+        self.loc, self.cache = localizer, cache
         self.precision = precision
         self.episodes = list(episodes)
         self.sat_px = sat_px
         self.max_obs = max_obs
         self.lookahead_chunk = lookahead_chunk
         self.diag = sat_px * math.sqrt(2.0)
-        scenes = sorted({e.scene for e in self.episodes})
-        feats = [cache.get(s) for s in scenes]
-        index = {s: i for i, s in enumerate(scenes)}
-        self.scene_idx = torch.tensor([index[e.scene] for e in self.episodes], dtype=torch.long)
-        self.sat = torch.stack([f.sat for f in feats])  # (S, Ns, d)
-        self.views = [f.views for f in feats]  # S x (M, N, d)
+        self._scenes: tuple[str, ...] = ()
+        self._index_scenes()
         dev = self.sat.device
-        self.scene_idx = self.scene_idx.to(dev)
-        self.available = torch.stack([f.available.bool() for f in feats]).to(dev)[self.scene_idx]
         B, M = len(self.episodes), self.available.shape[1]
         self.num_views = M
         self.pad = prompt_pad.to(dev)
@@ -199,12 +205,9 @@ class EpisodeBatch:
             if self.has_gt
             else None
         )
-        self.records = [EpisodeRecord(e.episode, e.scene) for e in self.episodes]
-        for e in self.episodes:
-            if not 1 <= e.initial_view <= M:
-                raise ValueError(f"episode {e.episode}: initial view {e.initial_view} outside 1..{M}")
+        self.records = [_new_record(e) for e in self.episodes]
+        init = self._initial_views(self.episodes)
         rows = torch.arange(B, device=dev)
-        init = torch.tensor([e.initial_view for e in self.episodes], dtype=torch.long, device=dev)
         with torch.no_grad(), self._amp():
             self.Q = localizer.init_query(prompt_tokens.to(dev), self.pad, self._view_tokens(rows, init)).float()
             self.state = torch.empty(0)
@@ -212,10 +215,66 @@ class EpisodeBatch:
             self.scores = torch.zeros(B, device=dev)
             self._decode(rows, init, first=True)
 
+    def restart(self, rows: torch.Tensor, episodes: Sequence[EpisodeSpec], prompt_tokens: torch.Tensor,
+                prompt_pad: torch.Tensor) -> None:
+        """Start new ``episodes`` in ``rows`` (R,) long, e.g. finished ones (a vector env's
+        reset): their history, query and record start over; the other rows are untouched.
+
+        ``prompt_tokens`` (R, P', d), ``prompt_pad`` (R, P') from ``loc.encode_prompt``; a
+        width P' that differs from the batch's is padded (padding tokens change nothing)."""
+        if len(rows) == 0:
+            return
+        episodes = list(episodes)
+        if self.has_gt and any(e.gt_box is None for e in episodes):
+            raise ValueError("this batch has ground truth: restarted episodes need gt_box too")
+        init = self._initial_views(episodes)
+        for r, e in zip(rows.tolist(), episodes, strict=True):
+            self.episodes[r] = e
+            self.records[r] = _new_record(e)
+        self._index_scenes()
+        dev = self.sat.device
+        rows, init = rows.to(dev), init.to(dev)
+        tokens, pad = prompt_tokens.to(dev), prompt_pad.to(dev)
+        width = max(pad.shape[1], self.pad.shape[1])
+        self.Q, self.pad = pad_prompt(self.Q, self.pad, width)
+        tokens, pad = pad_prompt(tokens, pad, width)
+        if self.has_gt:
+            self.gt[rows] = torch.tensor([e.gt_box for e in episodes], dtype=torch.float64, device=dev)
+        self.observed[rows] = False
+        self.n_obs[rows] = 0
+        self.live[rows] = True
+        self.pad[rows] = pad
+        with torch.no_grad(), self._amp():
+            self.Q[rows] = self.loc.init_query(tokens, pad, self._view_tokens(rows, init)).float()
+            self._decode(rows, init)
+
     # --- internals -----------------------------------------------------------------------
     def _amp(self):
         """The localizer's forward in the engine's precision; what leaves it is cast to fp32."""
         return autocast(self.precision, self.sat.device)
+
+    def _index_scenes(self) -> None:
+        """(Re)build the satellite tokens (S, Ns, d) and view tokens of the episodes' distinct
+        scenes, the row -> scene index (B,) and the availability masks (B, M)."""
+        scenes = tuple(sorted({e.scene for e in self.episodes}))
+        if scenes != self._scenes:
+            feats = [self.cache.get(s) for s in scenes]
+            self.sat = torch.stack([f.sat for f in feats])  # (S, Ns, d)
+            self.views = [f.views for f in feats]  # S x (M, N, d)
+            self._scene_available = torch.stack([f.available.bool() for f in feats]).to(self.sat.device)
+            self._scenes = scenes
+        index = {s: i for i, s in enumerate(scenes)}
+        self.scene_idx = torch.tensor([index[e.scene] for e in self.episodes], dtype=torch.long,
+                                      device=self.sat.device)
+        self.available = self._scene_available[self.scene_idx]
+
+    def _initial_views(self, episodes: Sequence[EpisodeSpec]) -> torch.Tensor:
+        """(R,) long initial view ids; ValueError for one outside 1..M."""
+        m = self._scene_available.shape[1]
+        for e in episodes:
+            if not 1 <= e.initial_view <= m:
+                raise ValueError(f"episode {e.episode}: initial view {e.initial_view} outside 1..{m}")
+        return torch.tensor([e.initial_view for e in episodes], dtype=torch.long, device=self.sat.device)
 
     def _view_tokens(self, rows: torch.Tensor, view_ids: torch.Tensor) -> torch.Tensor:
         """(R,) rows, (R,) view ids -> (R, N, d) cached tokens of those views."""
@@ -352,6 +411,16 @@ class EpisodeBatch:
                 decision = policy.decide(self.context(rows, privileged))
             self.apply(rows, decision)
         return self.records
+
+
+def pad_prompt(tokens: torch.Tensor, pad: torch.Tensor, width: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Prompt tokens (B, P, d) and pad (B, P) widened to ``width`` >= P with padding tokens
+    (zeros, pad True), which no localizer step reads."""
+    extra = width - pad.shape[1]
+    if extra <= 0:
+        return tokens, pad
+    tokens = torch.cat([tokens, tokens.new_zeros(tokens.shape[0], extra, tokens.shape[2])], dim=1)
+    return tokens, torch.cat([pad, pad.new_ones(pad.shape[0], extra)], dim=1)
 
 
 def run_episodes(

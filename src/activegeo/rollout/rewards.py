@@ -54,19 +54,27 @@ def step_rewards(
         raise ValueError("ious, rhos and views need one entry per observation")
     if cfg.lam_move and angles_deg is None:
         raise ValueError("lam_move needs the viewpoint angle matrix")
-    rewards = []
-    for t in range(len(u) - 1):  # Continue from observation t+1 to t+2 (0-based t)
-        u_max = u[: t + 1].max()
-        cost = cfg.lam
-        if cfg.lam_move:
-            cost += cfg.lam_move * float(angles_deg[views[t] - 1, views[t + 1] - 1])
-        if cfg.delta_rho and u_max == 0 and u[t + 1] == 0:
-            rewards.append(rho[: t + 1].min() - rho[t + 1] - cost)
-        else:
-            rewards.append(u[t + 1] - u_max - cost)
+    cost = np.full(len(u) - 1, cfg.lam)  # decision t: Continue from observation t+1 to t+2
+    if cfg.lam_move:
+        v = np.asarray(views, dtype=np.int64)
+        cost = cost + cfg.lam_move * np.asarray(angles_deg)[v[:-1] - 1, v[1:] - 1]
+    rewards = list(continue_reward(np.maximum.accumulate(u)[:-1], u[1:], np.minimum.accumulate(rho)[:-1],
+                                   rho[1:], cost, cfg.delta_rho))
     if stopped:
         rewards.append(0.0)
     return np.asarray(rewards, dtype=np.float64)
+
+
+def continue_reward(u_max, u_next, rho_min, rho_next, cost, delta_rho: bool = True) -> np.ndarray:
+    """The reward of Continue decisions, elementwise over arrays of one shape: ``u_max`` =
+    max IoU so far, ``u_next`` = IoU after the new view, ``rho_min`` / ``rho_next`` the same
+    for the normalized centre distance, ``cost`` = lam (+ lam_move * degrees flown)."""
+    u_max, u_next = np.asarray(u_max, np.float64), np.asarray(u_next, np.float64)
+    gain = u_next - u_max
+    if delta_rho:
+        fallback = (u_max == 0) & (u_next == 0)
+        gain = np.where(fallback, np.asarray(rho_min, np.float64) - np.asarray(rho_next, np.float64), gain)
+    return gain - cost
 
 
 def returns_to_go(rewards: Sequence[float]) -> np.ndarray:
