@@ -7,6 +7,7 @@ import torch
 
 from activegeo.cli.main import main
 from activegeo.data.dataset import GeoDataset
+from activegeo.geometry import boxes as bx
 from activegeo.eval.policies import make_policy
 from activegeo.eval.run import evaluate, miou_by_step, subsample
 from activegeo.models.checkpoint import save_localizer
@@ -100,6 +101,15 @@ def test_eval_cli_writes_metrics_and_episodes(tiny_dataset, tiny_model, tmp_path
     assert m["split"] == "zeroshot" and m["policy"] == "fixed-2" and m["avg_views"] == 2.0
     lines = (out / "episodes.jsonl").read_text().splitlines()
     assert len(lines) == m["episodes"]
+    # each line stands alone: target, ground-truth box and prompt parts recompute its IoU
+    ds = GeoDataset(tiny_dataset, "zeroshot")
+    for line, ep in zip(lines, ds.episodes, strict=True):
+        row = json.loads(line)
+        assert (row["episode"], row["scene"], row["target"]) == (ep.episode, ep.scene, ep.target)
+        assert row["gt_box"] == ds.target(ep.scene, ep.target).sat_box.tolist()
+        assert row["prompt"] == "P+B" and len(row["views"]) == 2
+        iou = float(bx.iou(torch.tensor([row["final_box"]]), torch.tensor([row["gt_box"]]))[0])
+        assert row["final_iou"] == pytest.approx(iou, abs=1e-6)
     assert "fixed-2 on zeroshot" in capsys.readouterr().out
     # text is not part of zero-shot episodes: a text-only prompt is a clear error
     rc = main(["eval", "--localizer", str(run), "--data", str(tiny_dataset), "--split", "zeroshot",

@@ -28,7 +28,7 @@ ZEROSHOT_PROMPTS = ("P", "B", "P+B")
 def episode_specs(ds: GeoDataset, episodes: Sequence[Episode]) -> list[EpisodeSpec]:
     """Dataset episodes -> engine specs with the satellite ground truth (xyxy pixels)."""
     return [EpisodeSpec(e.episode, e.scene, e.initial_view,
-                        tuple(float(v) for v in ds.target(e.scene, e.target).sat_box))
+                        tuple(float(v) for v in ds.target(e.scene, e.target).sat_box), e.target)
             for e in episodes]
 
 
@@ -59,7 +59,8 @@ def evaluate(loc, tokenizer, ds: GeoDataset, policy, prompt: str = "P+B+L",
              cache: FeatureCache | None = None, batch_size: int = 256,
              max_episodes: int | None = None, episodes: Sequence[Episode] | None = None,
              precision: str = "auto"):
-    """Run ``policy`` on the episodes of ``ds`` -> (metrics dict, records).
+    """Run ``policy`` on the episodes of ``ds`` -> (metrics dict, records); each record holds
+    its ``target``, ``gt_box`` (xyxy satellite pixels) and the ``prompt`` parts it used.
 
     Metrics: ``episodes``, ``miou``, ``miou_se`` (over episodes), ``miou_se_scenes`` (clustered
     by scene, :func:`~activegeo.eval.metrics.clustered_se`), ``acc25``, ``acc50``, ``avg_views``,
@@ -81,6 +82,8 @@ def evaluate(loc, tokenizer, ds: GeoDataset, policy, prompt: str = "P+B+L",
     with torch.no_grad():
         records = run_episodes(loc, cache, specs, batch, policy, sat_px, batch_size=batch_size,
                                precision=precision)
+    for rec, parts in zip(records, batch.parts(), strict=True):
+        rec.prompt = parts
     metrics = summarize([r.final_iou for r in records], [r.num_views for r in records])
     metrics["miou_se_scenes"] = clustered_se([r.final_iou for r in records], [r.scene for r in records])
     metrics["miou_by_step"] = miou_by_step(records)
@@ -96,7 +99,8 @@ def evaluate(loc, tokenizer, ds: GeoDataset, policy, prompt: str = "P+B+L",
 
 
 def write_results(out: str | Path, metrics: dict, records: Sequence[EpisodeRecord], config: dict) -> Path:
-    """``metrics.json`` (with the resolved config), ``episodes.jsonl`` and ``eval_config.json``."""
+    """``metrics.json`` (with the resolved config), ``episodes.jsonl`` (one
+    :meth:`EpisodeRecord.to_json` row per episode) and ``eval_config.json``."""
     out = Path(out)
     atomic_write_jsonl(out / "episodes.jsonl", [r.to_json() for r in records])
     atomic_write_json(out / "eval_config.json", _plain(config))

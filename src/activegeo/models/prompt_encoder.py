@@ -43,6 +43,11 @@ class PromptBatch:
     def to(self, device) -> PromptBatch:
         return PromptBatch(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
 
+    def parts(self) -> list[str]:
+        """The parts each row holds, as prompt specs (``"P+B"``), in P, B, L order."""
+        flags = torch.stack([self.has_point, self.has_box, self.has_text], dim=1).tolist()
+        return ["+".join(p for p, on in zip(PROMPT_PARTS, row, strict=True) if on) for row in flags]
+
     def take(self, index: torch.Tensor) -> PromptBatch:
         """Rows ``index`` (long (K,) or bool (B,)) as a new batch; repeats allowed."""
         return PromptBatch(**{f.name: getattr(self, f.name)[index] for f in fields(self)})

@@ -148,7 +148,9 @@ class EpisodeRecord:
         return self.ious[-1]
 
     def to_json(self) -> dict:
-        """A JSON-able per-episode row (no tensors)."""
+        """A JSON-able per-episode row (no tensors): the fields above (boxes xyxy satellite
+        pixels) but ``decisions``, plus ``final_box``, ``num_views``, ``actions`` and, with
+        ground truth, ``final_iou``."""
         row = {k: v for k, v in dataclasses.asdict(self).items() if k != "decisions"}
         row["final_box"] = self.final_box
         row["num_views"] = self.num_views

@@ -1,0 +1,52 @@
+"""What an ActiveGeo environment steps, built from paths: a dataset split and a localizer run.
+
+``load_world(data, localizer, split, prompt)`` loads the trained localizer (frozen, eval
+mode), the split's episodes with their satellite ground truth, one prompt row per episode
+with the parts of ``prompt`` it has, a feature cache and the viewpoint angles (for the
+movement cost).  The single and the vector env share it, so both see the same episodes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from activegeo.data.dataset import GeoDataset
+from activegeo.eval.run import episode_specs, prompt_batch, subsample
+from activegeo.models.feature_cache import FeatureCache
+from activegeo.models.prompt_encoder import PromptBatch, parse_prompt_spec
+from activegeo.rollout.engine import EpisodeSpec
+from activegeo.train.localizer import load_trained_localizer
+from activegeo.utils.errors import UserError
+
+
+@dataclass
+class World:
+    """The object form of an env's inputs (what ``ActiveGeoEnv(...)`` takes)."""
+
+    localizer: object
+    cache: FeatureCache
+    episodes: list[EpisodeSpec]
+    """With ``gt_box`` (xyxy satellite pixels) and ``target``."""
+    prompt: PromptBatch
+    """One row per episode, in ``episodes`` order."""
+    sat_px: int
+    angles_deg: np.ndarray | None
+    """(M, M) degrees flown between viewpoints, None when the dataset has no grid."""
+
+
+def load_world(data: str | Path, localizer: str | Path, split: str = "train", prompt: str = "P+B+L",
+               max_episodes: int | None = None, device: str = "cpu") -> World:
+    """Dataset root + localizer run folder -> :class:`World`; UserError on bad input."""
+    parse_prompt_spec(prompt)
+    loc, tok, _ = load_trained_localizer(localizer, device=device)
+    ds = GeoDataset(data, split)
+    episodes = subsample(ds.episodes, max_episodes)
+    if not episodes:
+        raise UserError(f"split '{split}' has no episodes", Path(data) / split / "episodes.jsonl")
+    angles = ds.grid.angle_between_deg() if ds.grid is not None else None
+    return World(loc, FeatureCache(loc, ds, device), episode_specs(ds, episodes),
+                 prompt_batch(ds, episodes, tok, prompt), int(ds.load_satellite(episodes[0].scene).shape[1]),
+                 angles)
