@@ -29,6 +29,24 @@ def test_registered_id_builds_the_env():
     assert obs["observed"].sum() == 1 and info["action_mask"][0] == 1
 
 
+def test_info_leaves_episode_to_record_episode_statistics():
+    env = gym.wrappers.RecordEpisodeStatistics(_env(reward=RewardConfig(lam=0.02)))
+    _, info = env.reset(seed=0)
+    assert "episode" not in info and isinstance(info["episode_id"], int)
+    total, steps, done = 0.0, 0, False
+    while not done:
+        legal = np.flatnonzero(env.unwrapped.action_masks()[1:]) + 1
+        _, r, done, _, info = env.step(int(legal[0]) if steps < 2 else 0)
+        total, steps = total + r, steps + 1
+    assert info["episode"]["l"] == steps == 3 and info["episode"]["r"] == pytest.approx(total)
+
+
+def test_sequential_reset_walks_the_episodes_in_order():
+    env = _env(sequential=True)
+    ids = [env.reset()[1]["episode_id"] for _ in range(len(env.episodes) + 1)]
+    assert ids == [e.episode for e in env.episodes] + [env.episodes[0].episode]
+
+
 def test_rewards_follow_the_spec_and_masks_track_history():
     env = _env(reward=RewardConfig(lam=0.02))
     obs, info = env.reset(options={"episode": 2})  # scene s001, view 2 unavailable

@@ -9,27 +9,41 @@ conventions of Gymnasium's Taxi and of MaskablePPO; Stop is always legal.  A mas
 
 Reward per SPEC §9 (:func:`activegeo.rollout.rewards.step_rewards`): 0 for Stop, the
 gain-cost reward for Continue.  The episode terminates on Stop, after the 7th observation,
-or when no viewpoint is left; ``info`` then holds the final ``iou`` and ``num_views``.
+or when no viewpoint is left; it is never truncated.  ``info`` holds ``episode_id`` (the
+dataset's episode number; ``"episode"`` belongs to Gymnasium's ``RecordEpisodeStatistics``),
+the current ``iou``, ``num_views`` and ``box`` (xyxy satellite pixels).
+
+Build it from paths, ``gym.make(ENV_ID, data=DIR, localizer=RUN, split="train",
+prompt="P+B+L", lam=0.01)``, or from objects (:meth:`ActiveGeoEnv.__init__`).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import torch
 from gymnasium import spaces
 
+from activegeo.env.world import load_world
 from activegeo.rollout.engine import MAX_OBSERVATIONS, STOP, EpisodeBatch, EpisodeSpec
 from activegeo.rollout.rewards import RewardConfig, step_rewards
+
+
+def observation_space(state_dim: int, num_views: int) -> spaces.Dict:
+    """The Dict space of one env: ``state`` (D,) float32 and ``observed`` (M,) int8."""
+    return spaces.Dict({"state": spaces.Box(-np.inf, np.inf, (state_dim,), np.float32),
+                        "observed": spaces.MultiBinary(num_views)})
 
 
 class ActiveGeoEnv(gym.Env):
     """One episode at a time from ``episodes`` (each needs ``gt_box``) and its ``prompt`` rows.
 
     ``reset(options={"episode": i})`` picks episode index i; otherwise one is drawn with the
-    env's seeded generator.  ``angles_deg`` (M, M) is needed when ``reward.lam_move`` > 0.
+    env's seeded generator, or, with ``sequential=True``, the next one in order (wrapping).
+    ``angles_deg`` (M, M) is needed when ``reward.lam_move`` > 0.
     """
 
     metadata = {"render_modes": []}
@@ -44,22 +58,28 @@ class ActiveGeoEnv(gym.Env):
         reward: RewardConfig | None = None,
         max_obs: int = MAX_OBSERVATIONS,
         angles_deg: np.ndarray | None = None,
+        sequential: bool = False,
     ):
         if not episodes or any(e.gt_box is None for e in episodes):
             raise ValueError("the environment needs episodes with ground-truth boxes")
         self.loc, self.cache, self.prompt = localizer, cache, prompt
         self.episodes, self.sat_px, self.max_obs = list(episodes), sat_px, max_obs
         self.reward_cfg, self.angles_deg = reward or RewardConfig(), angles_deg
+        self.sequential, self._next = sequential, 0
         self._batch = self._start(0)
-        state_dim, num_views = self._batch.state.shape[1], self._batch.num_views
-        self.observation_space = spaces.Dict(
-            {
-                "state": spaces.Box(-np.inf, np.inf, (state_dim,), np.float32),
-                "observed": spaces.MultiBinary(num_views),
-            }
-        )
-        self.action_space = spaces.Discrete(num_views + 1)
+        self.observation_space = observation_space(self._batch.state.shape[1], self._batch.num_views)
+        self.action_space = spaces.Discrete(self._batch.num_views + 1)
         self._done = False
+
+    @classmethod
+    def from_paths(cls, data: str | Path, localizer: str | Path, split: str = "train", prompt: str = "P+B+L",
+                   lam: float = 0.01, lam_move: float = 0.0, delta_rho: bool = True,
+                   max_episodes: int | None = None, device: str = "cpu", **kw) -> ActiveGeoEnv:
+        """Dataset root + localizer run folder -> env over the split's episodes (see
+        :func:`activegeo.env.world.load_world`); ``kw`` as in ``__init__``."""
+        w = load_world(data, localizer, split, prompt, max_episodes, device)
+        return cls(w.localizer, w.cache, w.episodes, w.prompt, w.sat_px,
+                   RewardConfig(lam, lam_move, delta_rho), angles_deg=w.angles_deg, **kw)
 
     def _start(self, index: int) -> EpisodeBatch:
         with torch.no_grad():
@@ -82,7 +102,7 @@ class ActiveGeoEnv(gym.Env):
 
     def _info(self) -> dict:
         rec = self._batch.records[0]
-        info = {"action_mask": self.action_masks().astype(np.int8), "episode": rec.episode}
+        info = {"action_mask": self.action_masks().astype(np.int8), "episode_id": rec.episode}
         info.update(iou=rec.ious[-1], num_views=rec.num_views, box=np.asarray(rec.boxes[-1]))
         return info
 
@@ -92,6 +112,8 @@ class ActiveGeoEnv(gym.Env):
             index = int(options["episode"])
             if not 0 <= index < len(self.episodes):
                 raise ValueError(f"episode index {index} outside 0..{len(self.episodes) - 1}")
+        elif self.sequential:
+            index, self._next = self._next, (self._next + 1) % len(self.episodes)
         else:
             index = int(self.np_random.integers(len(self.episodes)))
         self._batch = self._start(index)
@@ -115,3 +137,9 @@ class ActiveGeoEnv(gym.Env):
         if invalid:
             info["invalid_action"] = True
         return self._obs(), reward, self._done, False, info
+
+
+def make_env(data: str | Path | None = None, **kw) -> ActiveGeoEnv:
+    """The registered entry point: :meth:`ActiveGeoEnv.from_paths` when ``data`` is given,
+    else the object form ``ActiveGeoEnv(localizer, cache, episodes, prompt, sat_px, ...)``."""
+    return ActiveGeoEnv.from_paths(data, **kw) if data is not None else ActiveGeoEnv(**kw)

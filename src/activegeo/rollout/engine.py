@@ -304,14 +304,17 @@ class EpisodeBatch:
         if self.has_gt:
             u = bx.iou(xyxy, self.gt[rows])
             rho = bx.centre_distance(xyxy, self.gt[rows]) / self.diag
-        for j, r in enumerate(rows.tolist()):
+        boxes, scores, views = xyxy.tolist(), score.tolist(), view_ids.tolist()
+        if self.has_gt:
+            ious, rhos = u.tolist(), rho.tolist()
+        for j, r in enumerate(rows.tolist()):  # python lists: one conversion, not one per number
             rec = self.records[r]
-            rec.views.append(int(view_ids[j]))
-            rec.boxes.append([float(x) for x in xyxy[j]])
-            rec.scores.append(float(score[j]))
+            rec.views.append(int(views[j]))
+            rec.boxes.append(boxes[j])
+            rec.scores.append(float(scores[j]))
             if self.has_gt:
-                rec.ious.append(float(u[j]))
-                rec.rhos.append(float(rho[j]))
+                rec.ious.append(ious[j])
+                rec.rhos.append(rhos[j])
 
     def _lookahead(self, rows: torch.Tensor, candidates: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
         result = torch.full(candidates.shape, float("nan"), dtype=torch.float64, device=candidates.device)
