@@ -1,6 +1,3 @@
-import json
-import string
-
 import pytest
 import torch
 
@@ -44,37 +41,6 @@ def test_word_text_encoder_handles_empty_rows():
     pad = ids == 0
     out = enc(ids, pad)
     assert out.shape == (2, 3, 16) and torch.isfinite(out).all()
-
-
-@pytest.fixture(scope="module")
-def tiny_dinov2(tmp_path_factory):
-    transformers = pytest.importorskip("transformers")
-    path = tmp_path_factory.mktemp("dinov2")
-    cfg = transformers.Dinov2Config(hidden_size=32, num_hidden_layers=1, num_attention_heads=2,
-                                    intermediate_size=64, patch_size=8, image_size=32)
-    torch.manual_seed(0)
-    transformers.Dinov2Model(cfg).save_pretrained(path)
-    return path
-
-
-@pytest.fixture(scope="module")
-def tiny_clip(tmp_path_factory):
-    transformers = pytest.importorskip("transformers")
-    src, path = tmp_path_factory.mktemp("clip_src"), tmp_path_factory.mktemp("clip")
-    vocab = {"<|startoftext|>": 0, "<|endoftext|>": 1}
-    for c in string.ascii_lowercase:
-        vocab[c] = len(vocab)
-        vocab[c + "</w>"] = len(vocab)
-    (src / "vocab.json").write_text(json.dumps(vocab))
-    (src / "merges.txt").write_text("#version: 0.2\n")
-    transformers.CLIPTokenizer(str(src / "vocab.json"), str(src / "merges.txt")).save_pretrained(path)
-    cfg = transformers.CLIPTextConfig(vocab_size=len(vocab), hidden_size=32, intermediate_size=64,
-                                      num_hidden_layers=1, num_attention_heads=2,
-                                      max_position_embeddings=32, bos_token_id=0, eos_token_id=1,
-                                      pad_token_id=1)
-    torch.manual_seed(0)
-    transformers.CLIPTextModel(cfg).save_pretrained(path)
-    return path
 
 
 def test_dinov2_from_local_dir(tiny_dinov2):

@@ -46,6 +46,9 @@ def _add_localizer(sub) -> None:
                    help="stage single: an architecture NAME (mopt, the default; or a passive baseline: "
                         "detgeo, ocgnet, recot, trogeo) or a builder setting KEY=VALUE, e.g. d=96, "
                         "image_backbone=dinov2, dinov2_path=/models/dinov2; repeatable")
+    p.add_argument("--pretrained-lr-mult", type=float,
+                   help="lr multiplier of DINOv2 / CLIP fine-tuned with --model freeze_pretrained=false "
+                        "(default 0.1)")
     p.add_argument("--resume", action="store_true", help="continue from the run's latest checkpoint")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_run_localizer)
@@ -80,7 +83,8 @@ def _run_localizer(args: argparse.Namespace) -> int:
     overrides = {"steps": args.steps, "batch_size": args.batch_size, "lr": args.lr,
                  "checkpoint_every": args.checkpoint_every, "max_scenes": args.max_scenes,
                  "tau": args.tau, "pi_weights": tuple(args.pi_weights) if args.pi_weights else None,
-                 "aux_reid": args.aux_reid, "precision": args.precision}
+                 "aux_reid": args.aux_reid, "precision": args.precision,
+                 "pretrained_lr_mult": args.pretrained_lr_mult}
     settings |= {k: v for k, v in overrides.items() if v is not None}
     try:
         settings["model"] = merge_settings(settings.get("model", {}), parse_model_settings(args.model))

@@ -105,18 +105,36 @@ def _load_local(model_cls, path, what: str, name: str, freeze: bool):
     return model.requires_grad_(not freeze)
 
 
-class Dinov2Encoder(nn.Module):
+class PretrainedEncoder(nn.Module):
+    """An encoder around a ``transformers`` backbone ``self.model`` loaded from the local
+    folder ``self.source``.  With ``frozen`` the backbone never trains and stays in eval mode
+    (the localizer reports it in ``frozen_modules``); its projection always trains."""
+
+    def __init__(self, model: nn.Module, source: str, frozen: bool):
+        super().__init__()
+        self.model, self.source, self.frozen = model, source, frozen
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        if self.frozen:
+            self.model.eval()
+        return self
+
+
+class Dinov2Encoder(PretrainedEncoder):
     """DINOv2 patch tokens (CLS dropped) projected to ``d``, plus the sine encoding.
 
     ``(B, 3, H, W)`` in [0, 1] -> ``(B, (H//p)*(W//p), d)``, p = the model's patch size.
-    ``freeze`` keeps the DINOv2 weights fixed (the projection always trains).
+    ``freeze`` keeps the DINOv2 weights fixed (the projection always trains); ``shared``, a
+    ``Dinov2Model`` already loaded from ``path``, is reused instead of a second copy.
     """
 
-    def __init__(self, d: int, path: str, freeze: bool = True):
-        super().__init__()
+    def __init__(self, d: int, path: str, freeze: bool = True, shared: nn.Module | None = None):
         from transformers import Dinov2Model
 
-        self.model = _load_local(Dinov2Model, path, "the dinov2 backbone", "DINOv2", freeze)
+        model = shared if shared is not None else _load_local(Dinov2Model, path, "the dinov2 backbone", "DINOv2",
+                                                              freeze)
+        super().__init__(model, str(path), freeze)
         self.patch = int(self.model.config.patch_size)
         self.proj = nn.Linear(self.model.config.hidden_size, d)
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
@@ -153,14 +171,14 @@ class WordTextEncoder(nn.Module):
         return self.encoder(x, src_key_padding_mask=pad & ~empty)
 
 
-class CLIPTextEncoder(nn.Module):
+class CLIPTextEncoder(PretrainedEncoder):
     """``CLIPTextModel`` token states projected to ``d`` -> ``(B, L, d)``; ids from its tokenizer."""
 
     def __init__(self, d: int, path: str, freeze: bool = True):
-        super().__init__()
         from transformers import CLIPTextModel
 
-        self.model = _load_local(CLIPTextModel, path, "the clip text encoder", "CLIP text", freeze)
+        super().__init__(_load_local(CLIPTextModel, path, "the clip text encoder", "CLIP text", freeze),
+                         str(path), freeze)
         self.proj = nn.Linear(self.model.config.hidden_size, d)
         self.max_len = int(self.model.config.max_position_embeddings)
 
@@ -171,13 +189,16 @@ class CLIPTextEncoder(nn.Module):
         return self.proj(out)
 
 
-def _cnn(d, **kw):
+def _cnn(d, share=None, **kw):
     return SmallCNN(d, widths=tuple(kw.get("cnn_widths", (16, 32, 48))),
                     extra_blocks=kw.get("cnn_extra_blocks", 1))
 
 
-def _dinov2(d, **kw):
-    return Dinov2Encoder(d, kw.get("dinov2_path"), freeze=kw.get("freeze_pretrained", True))
+def _dinov2(d, share=None, **kw):
+    """``share``: the other side's Dinov2Encoder; a frozen backbone is then one instance."""
+    freeze = kw.get("freeze_pretrained", True)
+    shared = share.model if isinstance(share, Dinov2Encoder) and freeze and share.frozen else None
+    return Dinov2Encoder(d, kw.get("dinov2_path"), freeze=freeze, shared=shared)
 
 
 def _words(d, **kw):
@@ -189,7 +210,7 @@ def _clip(d, **kw):
     return CLIPTextEncoder(d, kw.get("clip_path"), freeze=kw.get("freeze_pretrained", True))
 
 
-def _dual(d, **kw):
+def _dual(d, share=None, **kw):
     from activegeo.models.reid import DualEncoder  # reid builds on this module's blocks
 
     return DualEncoder(d, tuple(kw.get("cnn_widths", (16, 32, 48))), kw.get("cnn_extra_blocks", 1),
@@ -201,11 +222,13 @@ IMAGE_BACKBONES = {"cnn": _cnn, "dinov2": _dinov2, "dual": _dual}
 TEXT_BACKBONES = {"words": _words, "clip": _clip}
 
 
-def build_image_encoder(name: str, d: int, **kw) -> nn.Module:
-    """Registry lookup: ``name`` in :data:`IMAGE_BACKBONES`; ``kw`` are the builder numbers."""
+def build_image_encoder(name: str, d: int, share: nn.Module | None = None, **kw) -> nn.Module:
+    """Registry lookup: ``name`` in :data:`IMAGE_BACKBONES`; ``kw`` are the builder numbers.
+    ``share``: an encoder built for the other side; a frozen pretrained backbone is reused
+    from it (one instance), anything that trains is built anew."""
     if name not in IMAGE_BACKBONES:
         raise UserError(f"unknown image backbone {name!r} (choose from {sorted(IMAGE_BACKBONES)})")
-    return IMAGE_BACKBONES[name](d, **kw)
+    return IMAGE_BACKBONES[name](d, share=share, **kw)
 
 
 def build_text_encoder(name: str, d: int, **kw) -> nn.Module:

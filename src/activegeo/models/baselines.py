@@ -288,6 +288,12 @@ class _SingleViewBaseline(nn.Module):
     def frozen_in_multiview(self) -> list[nn.Module]:
         return []
 
+    def pretrained_backbones(self) -> dict[str, nn.Module]:
+        return {}  # the baselines train their own CNN
+
+    def frozen_modules(self) -> dict[str, nn.Module]:
+        return {}
+
     def encoder_hash(self) -> str:
         """sha256 over every weight: the feature cache key (the query CNN runs in init_query)."""
         return weights_sha256(self.state_dict())

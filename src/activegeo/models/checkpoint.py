@@ -3,9 +3,15 @@
 Layout of ``<dir>``::
 
     config.json        {"format": "activegeo-checkpoint", "format_version": 1, "kind": ...,
-                        "config": builder kwargs, "weights_sha256": ..., "extra": {...}}
-    model.safetensors  the state dict (no pickle anywhere)
+                        "config": builder kwargs, "weights_sha256": ..., "extra": {...},
+                        "references": {module path: {"source": folder, "sha256": ...}}}
+    model.safetensors  the state dict (no pickle anywhere), less the referenced modules
     vocab.json         the word tokenizer, when there is one
+
+A frozen pretrained backbone (DINOv2, CLIP text) is not stored: ``references`` names the
+local folder it loads from and the sha256 of its weights (:func:`weights_sha256`), so a
+ViT-L run's checkpoints stay small.  Loading rebuilds it from that folder and refuses other
+weights there (one UserError line).
 
 Every file is written atomically; ``config.json`` last, so a folder with a config always
 has the weights it names.  Loading refuses a missing or truncated file, another kind or
@@ -21,7 +27,8 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
-from activegeo.models.tokenizer import WordTokenizer
+from activegeo.models.localizer import weights_sha256
+from activegeo.models.tokenizer import HFTokenizer, WordTokenizer
 from activegeo.utils.errors import UserError
 from activegeo.utils.io import atomic_path, atomic_write_json, read_json, sha256_file
 
@@ -30,11 +37,16 @@ CONFIG, WEIGHTS, VOCAB = "config.json", "model.safetensors", "vocab.json"
 
 
 def save_checkpoint(directory: str | Path, model: torch.nn.Module, kind: str, config: dict,
-                    tokenizer: WordTokenizer | None = None, extra: dict | None = None) -> None:
-    """Write ``model``'s weights, ``config`` (the builder kwargs) and the tokenizer to ``directory``."""
+                    tokenizer: WordTokenizer | None = None, extra: dict | None = None,
+                    references: dict[str, dict] | None = None) -> None:
+    """Write ``model``'s weights, ``config`` (the builder kwargs) and the tokenizer to
+    ``directory``; the submodules named in ``references`` are left out of the weights."""
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
-    state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    references = references or {}
+    prefixes = tuple(f"{name}." for name in references)
+    state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()
+             if not (prefixes and k.startswith(prefixes))}
     with atomic_path(directory / WEIGHTS) as tmp:
         save_file(state, str(tmp))
     if tokenizer is not None:
@@ -42,7 +54,7 @@ def save_checkpoint(directory: str | Path, model: torch.nn.Module, kind: str, co
     atomic_write_json(directory / CONFIG, {
         "format": FORMAT, "format_version": FORMAT_VERSION, "kind": kind, "config": config,
         "weights_sha256": sha256_file(directory / WEIGHTS), "has_vocab": tokenizer is not None,
-        "extra": extra or {},
+        "extra": extra or {}, "references": references,
     })
 
 
@@ -93,10 +105,46 @@ LOCALIZER_KIND = "localizer"
 _LOCALIZER_RUNTIME = {"reuse_init_for_mv", "freeze_pretrained"}
 
 
-def save_localizer(directory: str | Path, loc, tokenizer: WordTokenizer | None = None,
+def pretrained_references(loc) -> dict[str, dict]:
+    """The frozen pretrained backbones of ``loc``: module path -> {"source": its folder,
+    "sha256": :func:`weights_sha256` of its weights} (one hash per shared instance)."""
+    hashes: dict[int, str] = {}
+    refs = {}
+    for name, enc in loc.pretrained_backbones().items():
+        if enc.frozen:
+            if id(enc.model) not in hashes:
+                hashes[id(enc.model)] = weights_sha256(enc.model.state_dict())
+            refs[f"{name}.model"] = {"source": enc.source, "sha256": hashes[id(enc.model)]}
+    return refs
+
+
+def _with_references(loc, meta: dict, state: dict[str, torch.Tensor], cfg_path: Path) -> dict[str, torch.Tensor]:
+    """``state`` plus the referenced backbones' weights as rebuilt from their folders, after
+    checking each folder still holds the weights the checkpoint names."""
+    refs = meta.get("references") or {}
+    if not isinstance(refs, dict):
+        raise UserError("checkpoint 'references' is not an object", cfg_path)
+    state = dict(state)
+    for name, ref in refs.items():
+        try:
+            module = loc.get_submodule(name)
+        except AttributeError:
+            raise UserError(f"checkpoint references a backbone '{name}' this model does not have", cfg_path) from None
+        own = module.state_dict()
+        if not isinstance(ref, dict) or weights_sha256(own) != ref.get("sha256"):
+            source = ref.get("source") if isinstance(ref, dict) else None
+            raise UserError(f"pretrained weights differ from the ones checkpoint {cfg_path.parent} was trained "
+                            f"with (sha256 of '{name}' does not match)", source)
+        state.update({f"{name}.{k}": v for k, v in own.items()})
+    return state
+
+
+def save_localizer(directory: str | Path, loc, tokenizer: WordTokenizer | HFTokenizer | None = None,
                    extra: dict | None = None) -> None:
-    """Save a :func:`~activegeo.models.registry.build_model` model (uses ``loc.config``)."""
-    save_checkpoint(directory, loc, LOCALIZER_KIND, loc.config, tokenizer, extra)
+    """Save a :func:`~activegeo.models.registry.build_model` model (uses ``loc.config``);
+    frozen pretrained backbones are referenced, not stored (:func:`pretrained_references`)."""
+    words = tokenizer if isinstance(tokenizer, WordTokenizer) else None  # CLIP's loads from clip_path
+    save_checkpoint(directory, loc, LOCALIZER_KIND, loc.config, words, extra, pretrained_references(loc))
 
 
 def load_localizer(directory: str | Path, device="cpu", **overrides):
@@ -114,5 +162,8 @@ def load_localizer(directory: str | Path, device="cpu", **overrides):
         loc = build_model(**{**meta["config"], **overrides})
     except TypeError as exc:
         raise UserError(f"checkpoint config does not describe a localizer ({exc})", Path(directory) / CONFIG) from None
+    state = _with_references(loc, meta, state, Path(directory) / CONFIG)
     load_state_strict(loc, state, Path(directory) / WEIGHTS)
+    if tokenizer is None and loc.config.get("text_backbone") == "clip":
+        tokenizer = HFTokenizer(loc.config["clip_path"])
     return loc.to(device), tokenizer, meta.get("extra", {})

@@ -35,7 +35,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from activegeo.models.backbones import build_image_encoder, build_text_encoder
+from activegeo.models.backbones import PretrainedEncoder, build_image_encoder, build_text_encoder
 from activegeo.models.prompt_encoder import PromptBatch, PromptEncoder
 
 
@@ -401,6 +401,22 @@ class Localizer(nn.Module):
         grounding = [self.ground_q, self.ground_k] if self.reid_dim else []
         return [self.uav_encoder, self.sat_encoder, self.prompt_encoder, self.attn_init, *grounding]
 
+    def pretrained_backbones(self) -> dict[str, PretrainedEncoder]:
+        """The encoders around a backbone loaded from a local folder (DINOv2, CLIP text), by
+        attribute path: ``.model`` the backbone, ``.source`` its folder, ``.frozen``."""
+        return {name: m for name, m in self.named_modules(remove_duplicate=False) if isinstance(m, PretrainedEncoder)}
+
+    def frozen_modules(self) -> dict[str, nn.Module]:
+        """Submodules that never train, by attribute path: the pretrained backbones loaded
+        frozen (``freeze_pretrained``) and every module marked ``always_frozen`` (the
+        view-robust encoder's body); one instance shared by the UAV and satellite sides is
+        listed under both names.  The trainer keeps them out of the optimizer in every stage;
+        checkpoints reference the pretrained ones by folder + sha256 instead of storing them."""
+        frozen = {f"{name}.model": m.model for name, m in self.pretrained_backbones().items() if m.frozen}
+        frozen |= {name: m for name, m in self.named_modules(remove_duplicate=False)
+                   if getattr(m, "always_frozen", False)}
+        return frozen
+
     def encoder_hash(self) -> str:
         """sha256 over the image encoders' weights: the feature cache key."""
         return weights_sha256({f"{prefix}.{name}": t for prefix, module in
@@ -451,7 +467,7 @@ def build_localizer(**numbers) -> Localizer:
                               "reid_extra_blocks", "dinov2_path", "clip_path",
                               "freeze_pretrained", "vocab_size", "text_layers", "heads", "max_text_len")}
     uav = build_image_encoder(cfg["image_backbone"], d, **kw)
-    sat = build_image_encoder(cfg["image_backbone"], d, **kw)
+    sat = build_image_encoder(cfg["image_backbone"], d, share=uav, **kw)  # one frozen backbone
     prompt = PromptEncoder(d, build_text_encoder(cfg["text_backbone"], d, **kw), cfg["fourier_freqs"])
     loc = Localizer(uav, sat, prompt, d=d, heads=cfg["heads"], ffn=cfg["ffn"],
                     num_queries=cfg["num_queries"], decoder_layers=cfg["decoder_layers"],

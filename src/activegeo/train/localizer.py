@@ -30,7 +30,7 @@ from activegeo.models.losses import multiview_loss, reid_loss, single_view_loss
 from activegeo.models.prompt_encoder import make_prompt_batch
 from activegeo.models.registry import architecture_of, build_model, is_multiview
 from activegeo.models.reid import point_cell
-from activegeo.models.tokenizer import WordTokenizer
+from activegeo.models.tokenizer import HFTokenizer, WordTokenizer
 from activegeo.train.batches import (
     prompt_item,
     random_subsets,
@@ -107,6 +107,8 @@ class LocalizerTrainConfig:
     """fp32, bf16 or auto (bf16 autocast where the hardware has fast bf16 units)."""
     model: dict = field(default_factory=dict)
     """Localizer builder settings (stage single; see models.localizer.DEFAULTS)."""
+    pretrained_lr_mult: float = 0.1
+    """lr multiplier of pretrained backbones fine-tuned with ``--model freeze_pretrained=false``."""
     resume: bool = False
 
 
@@ -153,7 +155,7 @@ def _build_or_resume(cfg: LocalizerTrainConfig, train: GeoDataset, run: Path):
         loc, tok, _ = load_localizer(found[0], reuse_init_for_mv=cfg.reuse_init)
         return loc, tok, found[0]
     if cfg.stage == "single":
-        tok = WordTokenizer.build(t.text for t in train.targets if t.text)
+        tok = _tokenizer(cfg.model, train)
         # image sizes come from the data: prompts are normalized by them
         settings = {**cfg.model, **_image_sizes(train), "vocab_size": tok.vocab_size}
         body = None
@@ -192,6 +194,14 @@ def _reid_settings(settings: dict):
                   "reid_extra_blocks": numbers["extra_blocks"]}
 
 
+def _tokenizer(model: dict, train: GeoDataset):
+    """CLIP's own tokenizer (from its folder) for the CLIP text encoder, else a word
+    vocabulary built from the training texts."""
+    if model.get("text_backbone") == "clip":
+        return HFTokenizer(model.get("clip_path"))
+    return WordTokenizer.build(t.text for t in train.targets if t.text)
+
+
 def _sat_box_sizes(ds: GeoDataset, sat_px: int) -> np.ndarray:
     """(n, 2) normalized (w, h) of the training targets' satellite boxes (for anchor fitting)."""
     boxes = np.array([t.sat_box for t in ds.targets], dtype=np.float64)
@@ -205,19 +215,27 @@ def _image_sizes(ds: GeoDataset) -> dict:
 
 
 def _trainable(loc, stage: str, reuse_init: bool) -> list[torch.nn.Parameter]:
-    for p in loc.parameters():
-        p.requires_grad_(True)
-    for module in loc.modules():  # e.g. the frozen view-robust encoder: no stage trains it
-        if getattr(module, "always_frozen", False):
-            module.requires_grad_(False)
+    """Switch requires_grad for ``stage`` and return the parameters that train.  What the
+    model reports in ``frozen_modules`` (frozen pretrained backbones, the view-robust
+    encoder) never trains."""
+    frozen = list(loc.frozen_modules().values())
     if stage == "multiview":
-        for module in loc.frozen_in_multiview():
-            for p in module.parameters():
-                p.requires_grad_(False)
+        frozen += loc.frozen_in_multiview()
         if reuse_init:  # the ablation never uses Attn_mv
-            for p in loc.attn_mv.parameters():
-                p.requires_grad_(False)
+            frozen.append(loc.attn_mv)
+    loc.requires_grad_(True)
+    for module in frozen:
+        module.requires_grad_(False)
     return [p for p in loc.parameters() if p.requires_grad]
+
+
+def _param_groups(loc, params: list[torch.nn.Parameter], lr: float, pretrained_lr_mult: float) -> list[dict]:
+    """Optimizer groups: fine-tuned pretrained backbones (``freeze_pretrained=false``) at
+    ``lr * pretrained_lr_mult``, everything else at ``lr``."""
+    tuned = {id(p) for m in loc.pretrained_backbones().values() for p in m.model.parameters()}
+    groups = [{"params": [p for p in params if id(p) not in tuned], "lr": lr},
+              {"params": [p for p in params if id(p) in tuned], "lr": lr * pretrained_lr_mult}]
+    return [g for g in groups if g["params"]]
 
 
 def _single_step(cfg, loc, model, samples, tok, step, ctx, g_aug, precision):
@@ -312,7 +330,8 @@ def train_localizer(cfg: LocalizerTrainConfig, ctx: DistContext | None = None, p
     params = _trainable(loc, cfg.stage, cfg.reuse_init)
     loc.train()
     model = ctx.wrap(loc)
-    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    opt = torch.optim.AdamW(_param_groups(loc, params, cfg.lr, cfg.pretrained_lr_mult), lr=cfg.lr,
+                            weight_decay=cfg.weight_decay)
     sched = warmup_cosine(opt, cfg.warmup, cfg.steps)
     start = 0
     if resumed_from is not None:
