@@ -1,0 +1,97 @@
+"""Steps per second: ActiveGeoVectorEnv against SyncVectorEnv of single ActiveGeoEnvs.
+
+    python benchmarks/vector_env.py --data data/demo [--localizer runs/demo/runs/multiview] \
+        [--split test] [--num-envs 64] [--steps 100] [--threads 2]
+
+Both run the same episodes (env j takes ``episodes[j::N]`` in order) and the same actions
+(a seeded random legal action per env, Stop with probability 0.3), so they must return the
+same rewards; the script checks that and prints the speed ratio last.  Without
+``--localizer`` a freshly initialized default localizer is used.  Every scene is encoded
+into the shared feature cache beforehand: the figure is about stepping, not encoding.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+from gymnasium.vector import SyncVectorEnv
+
+from activegeo.data.dataset import GeoDataset
+from activegeo.env import ActiveGeoEnv, ActiveGeoVectorEnv
+from activegeo.eval.run import episode_specs, prompt_batch, subsample
+from activegeo.models.feature_cache import FeatureCache
+from activegeo.models.localizer import build_localizer
+from activegeo.models.tokenizer import WordTokenizer
+from activegeo.train.localizer import load_trained_localizer
+
+
+def _actions(rng: np.random.Generator, masks: np.ndarray) -> np.ndarray:
+    """A random legal viewpoint per env, or Stop (0) with probability 0.3."""
+    views = [np.flatnonzero(m[1:]) + 1 for m in masks]
+    return np.array([0 if len(v) == 0 or rng.random() < 0.3 else int(rng.choice(v)) for v in views])
+
+
+def _run(env, steps: int, seed: int) -> tuple[float, float]:
+    """-> (seconds, sum of rewards) of ``steps`` vector steps after a reset."""
+    rng = np.random.default_rng(seed)
+    t0 = time.perf_counter()
+    _, info = env.reset(seed=seed)
+    total = 0.0
+    for _ in range(steps):
+        _, rewards, _, _, info = env.step(_actions(rng, info["action_mask"]))
+        total += float(np.sum(rewards))
+    return time.perf_counter() - t0, total
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--split", default="test")
+    ap.add_argument("--localizer")
+    ap.add_argument("--prompt", default="P+B+L")
+    ap.add_argument("--num-envs", type=int, default=64)
+    ap.add_argument("--steps", type=int, default=100)
+    ap.add_argument("--episodes", type=int, default=2048, help="a seeded subset of the split's episodes")
+    ap.add_argument("--threads", type=int, default=2)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    ds = GeoDataset(args.data, args.split)
+    if args.localizer:
+        loc, tok, _ = load_trained_localizer(args.localizer)
+    else:
+        torch.manual_seed(0)
+        tok = WordTokenizer.build(t.text for t in ds.targets if t.text)
+        scene = ds.scenes[0]
+        loc = build_localizer(uav_px=ds.load_view(scene, 1).shape[1], sat_px=ds.load_satellite(scene).shape[1],
+                              vocab_size=tok.vocab_size).eval()
+    episodes = subsample(ds.episodes, args.episodes)
+    specs, prompt = episode_specs(ds, episodes), prompt_batch(ds, episodes, tok, args.prompt)
+    sat_px = int(ds.load_satellite(episodes[0].scene).shape[1])
+    cache = FeatureCache(loc, ds, "cpu")
+    t0 = time.perf_counter()
+    cache.get_many(sorted({e.scene for e in episodes}))
+    print(f"encoded {len(cache)} scenes in {time.perf_counter() - t0:.1f} s (not timed below)")
+
+    n = args.num_envs
+    vec = ActiveGeoVectorEnv(loc, cache, specs, prompt, sat_px, num_envs=n, sequential=True)
+    index = [torch.arange(j, len(specs), n) for j in range(n)]
+    sync = SyncVectorEnv([lambda i=i: ActiveGeoEnv(loc, cache, [specs[k] for k in i], prompt.take(i), sat_px,
+                                                   sequential=True) for i in index])
+    t_vec, r_vec = _run(vec, args.steps, seed=0)
+    t_sync, r_sync = _run(sync, args.steps, seed=0)
+    env_steps = n * args.steps
+    print(f"{n} envs x {args.steps} steps = {env_steps} env steps, split {args.split}, prompt {args.prompt}, "
+          f"threads {args.threads}")
+    print(f"ActiveGeoVectorEnv: {t_vec:.2f} s, {env_steps / t_vec:.0f} steps/s   "
+          f"SyncVectorEnv: {t_sync:.2f} s, {env_steps / t_sync:.0f} steps/s")
+    print(f"sum of rewards: vector {r_vec:.6f}, sync {r_sync:.6f}")
+    if abs(r_vec - r_sync) > 1e-6 * max(1.0, abs(r_sync)):
+        raise SystemExit("the two envs disagree on the same episodes and actions")
+    print(f"speed ratio {t_sync / t_vec:.1f}x")
+
+
+if __name__ == "__main__":
+    main()

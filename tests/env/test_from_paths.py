@@ -1,0 +1,58 @@
+"""``gym.make`` / ``gym.make_vec`` from a dataset folder and a localizer run (tiny preset)."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from activegeo.data.dataset import GeoDataset
+from activegeo.env import ENV_ID, ActiveGeoVectorEnv
+from activegeo.models.checkpoint import save_localizer
+from activegeo.models.localizer import build_localizer
+from activegeo.models.tokenizer import WordTokenizer
+from activegeo.train.common import checkpoint_dir, publish_checkpoint
+from activegeo.utils.errors import UserError
+
+TINY = {"d": 32, "ffn": 64, "num_queries": 4, "decoder_layers": 1, "cnn_widths": [8, 16, 32]}
+
+
+@pytest.fixture(scope="module")
+def localizer_run(tiny_dataset, tmp_path_factory):
+    torch.manual_seed(0)
+    train = GeoDataset(tiny_dataset, "train")
+    tok = WordTokenizer.build(t.text for t in train.targets if t.text)
+    sizes = {"uav_px": train.load_view(train.scenes[0], 1).shape[1],
+             "sat_px": train.load_satellite(train.scenes[0]).shape[1]}
+    run = tmp_path_factory.mktemp("env_loc") / "run"
+    save_localizer(checkpoint_dir(run, 1), build_localizer(**TINY, **sizes, vocab_size=tok.vocab_size), tok)
+    publish_checkpoint(run, 1, done=True)
+    return run
+
+
+def test_three_episodes_under_record_episode_statistics(tiny_dataset, localizer_run):
+    env = gym.make(ENV_ID, data=tiny_dataset, localizer=localizer_run, split="train", prompt="P+B+L", lam=0.01)
+    env = gym.wrappers.RecordEpisodeStatistics(env)
+    train = GeoDataset(tiny_dataset, "train")
+    assert env.action_space.n == train.num_views + 1
+    for seed in range(3):
+        _, info = env.reset(seed=seed)
+        assert info["episode_id"] in {e.episode for e in train.episodes}
+        total, done, steps = 0.0, False, 0
+        while not done:  # one more view, then stop
+            mask = info["action_mask"]
+            action = int(np.flatnonzero(mask[1:])[0]) + 1 if steps == 0 else 0
+            _, r, done, _, info = env.step(action)
+            total, steps = total + r, steps + 1
+        assert info["episode"]["l"] == 2 and info["episode"]["r"] == pytest.approx(total)
+        assert info["num_views"] == 2 and 0.0 <= info["iou"] <= 1.0
+
+
+def test_make_vec_from_paths_and_bad_paths(tiny_dataset, localizer_run, tmp_path):
+    vec = gym.make_vec(ENV_ID, num_envs=4, data=tiny_dataset, localizer=localizer_run, split="val", prompt="P+B")
+    assert isinstance(vec, ActiveGeoVectorEnv)
+    obs, info = vec.reset(seed=0)
+    assert obs["state"].shape[0] == 4 and info["action_mask"].shape == (4, vec.single_action_space.n)
+    with pytest.raises(UserError, match="dataset folder does not exist"):
+        gym.make(ENV_ID, data=tmp_path / "nope", localizer=localizer_run)
+    with pytest.raises(UserError, match="prompt must be"):
+        gym.make(ENV_ID, data=tiny_dataset, localizer=localizer_run, prompt="X")
