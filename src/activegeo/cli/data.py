@@ -1,4 +1,4 @@
-"""``activegeo data build | stats | check | show``."""
+"""``activegeo data build | import | stats | check | show``."""
 
 from __future__ import annotations
 
@@ -19,6 +19,16 @@ def register(subparsers) -> None:
     p.add_argument("--workers", type=int, default=2, help="parallel render processes (default 2)")
     p.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
     p.set_defaults(func=_build)
+
+    p = sub.add_parser("import", help="convert a real dataset into the SPEC §3 layout")
+    fmt = p.add_subparsers(dest="import_format", required=True)
+    p = fmt.add_parser("cvogl", help="CVOGL_DroneAerial or CVOGL_SVI (DetGeo's query/, satellite/, *_{split}.pth)")
+    p.add_argument("src", type=Path, help="the CVOGL_DroneAerial or CVOGL_SVI folder")
+    p.add_argument("--out", required=True, type=Path, help="new dataset folder (written whole, then renamed)")
+    p.add_argument("--uav-px", type=int, default=256, help="query images resized to this square (default 256)")
+    p.add_argument("--sat-px", type=int, default=1024, help="satellite images resized to this square (default 1024)")
+    p.add_argument("--text-from-class", action="store_true", help="use each target's class name as its text prompt")
+    p.set_defaults(func=_import_cvogl)
 
     p = sub.add_parser("stats", help="print the SPEC §4 benchmark figures per split")
     p.add_argument("dir", type=Path)
@@ -47,6 +57,14 @@ def _build(args: argparse.Namespace) -> int:
         raise UserError(f"--workers must be at least 1, got {args.workers}")
     out = build_dataset(args.preset, args.out, workers=args.workers, seed=args.seed, progress=True)
     print(out)
+    return 0
+
+
+def _import_cvogl(args: argparse.Namespace) -> int:
+    from activegeo.data.import_cvogl import import_cvogl
+
+    counts = import_cvogl(args.src, args.out, args.uav_px, args.sat_px, args.text_from_class)
+    print(f"{args.out}: " + ", ".join(f"{split} {n} episodes" for split, n in counts.items()))
     return 0
 
 

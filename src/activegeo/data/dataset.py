@@ -646,13 +646,13 @@ def to_tensor(image: np.ndarray) -> torch.Tensor:
 
 
 class TargetViewDataset(torch.utils.data.Dataset):
-    """Stage-0 training samples: every (scene, target, view id) with the view available and
-    visibility >= ``min_visibility``.  Items are dicts (``torch.utils.data.default_collate``
+    """Stage-0 training samples: every (scene, target, view id) with the view available,
+    visibility >= ``min_visibility`` and a box or a point of the target in the view.  Items are dicts (``torch.utils.data.default_collate``
     batches them):
 
     * ``view`` float32 (3, U, U), ``satellite`` float32 (3, S, S), both in [0, 1];
     * ``sat_box`` float32 (4,) xyxy satellite pixels;
-    * ``view_box`` float32 (4,) normalized cxcywh of the target in the view;
+    * ``view_box`` float32 (4,) normalized cxcywh of the target in the view (NaN if unknown);
     * ``point`` float32 (2,) UAV pixels on a visible target pixel (the box centre if absent);
     * ``visibility`` float, ``scene`` str, ``target`` int, ``view_id`` int, ``text`` str.
     """
@@ -669,7 +669,7 @@ class TargetViewDataset(torch.utils.data.Dataset):
         self.samples: list[tuple[str, int, int]] = []
         for t in ds.targets:
             ok = ds.available_views(t.scene) & (t.visibility >= min_visibility)
-            ok &= np.array([b is not None for b in t.views])
+            ok &= np.array([b is not None or p is not None for b, p in zip(t.views, t.points, strict=True)])
             self.samples.extend((t.scene, t.target, int(v) + 1) for v in np.flatnonzero(ok))
 
     def __len__(self) -> int:
@@ -705,7 +705,7 @@ class TargetViewDataset(torch.utils.data.Dataset):
             "view": to_tensor(view),
             "satellite": to_tensor(self.satellite(scene)),
             "sat_box": torch.as_tensor(t.sat_box, dtype=torch.float32),
-            "view_box": torch.as_tensor(box, dtype=torch.float32),
+            "view_box": torch.as_tensor(box if box is not None else [np.nan] * 4, dtype=torch.float32),
             "point": torch.tensor(point, dtype=torch.float32),
             "visibility": float(t.visibility[view_id - 1]),
             "scene": scene,

@@ -27,20 +27,23 @@ def step_generator(seed: int, step: int, rank: int, purpose: str) -> torch.Gener
 
 
 def prompt_item(target, view_id: int, view_px: int) -> dict:
-    """The prompt a user would give in view ``view_id``: point and box in UAV pixels, text."""
+    """The prompt a user would give in view ``view_id``: point and box (None where the
+    annotation has no box, e.g. CVOGL) in UAV pixels, text."""
     box = target.views[view_id - 1]
     point = target.points[view_id - 1]
-    box_px = cxcywh_to_xyxy(denormalize(np.asarray(box, float), view_px, view_px))
+    box_px = None if box is None else cxcywh_to_xyxy(denormalize(np.asarray(box, float), view_px, view_px))
     if point is None:
         point = ((box_px[0] + box_px[2]) / 2, (box_px[1] + box_px[3]) / 2)
-    return {"point": point, "box": box_px.tolist(), "text": target.text}
+    return {"point": point, "box": None if box_px is None else box_px.tolist(), "text": target.text}
 
 
-def random_subsets(n: int, g: torch.Generator, has_text: list[bool]) -> list[frozenset]:
-    """A random non-empty prompt subset per sample; a sample without text never gets L alone."""
+def random_subsets(n: int, g: torch.Generator, has_text: list[bool], has_box: list[bool] | None = None) -> list[frozenset]:
+    """A random non-empty prompt subset per sample, among those holding a part the sample
+    has (every sample has a point): no L alone without text, no B alone without a box."""
     out = []
     for i in range(n):
-        choices = PROMPT_SUBSETS if has_text[i] else [s for s in PROMPT_SUBSETS if s != {"L"}]
+        have = {"P"} | ({"L"} if has_text[i] else set()) | ({"B"} if has_box is None or has_box[i] else set())
+        choices = [s for s in PROMPT_SUBSETS if s & have]
         out.append(choices[int(torch.randint(len(choices), (1,), generator=g))])
     return out
 
@@ -74,7 +77,8 @@ def single_view_batch(samples: TargetViewDataset, batch_size: int, seed: int, st
         sat_h, sat_w = sat.shape[:2]
         targets.append(torch.as_tensor(xyxy_to_cxcywh(normalize(t.sat_box, sat_w, sat_h)), dtype=torch.float32))
         items.append(prompt_item(t, view_id, view.shape[1]))
-    subsets = random_subsets(batch_size, g, [bool(it["text"]) for it in items])
+    subsets = random_subsets(batch_size, g, [bool(it["text"]) for it in items],
+                             [it["box"] is not None for it in items])
     return SingleViewBatch(torch.stack(views), torch.stack(sats), torch.stack(targets), items, subsets)
 
 
