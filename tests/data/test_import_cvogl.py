@@ -6,10 +6,10 @@ import os
 
 import pytest
 import torch
+from cvogl_fixture import write_cvogl
 
 from activegeo.cli.main import main
 from activegeo.data.dataset import GeoDataset
-from cvogl_fixture import write_cvogl
 
 
 def _import(src, out, *extra):

@@ -17,7 +17,10 @@ def _world():
     return random_world(num_scenes=5, num_views=6, unavailable={1: [2], 3: [1, 4]})
 
 
-def _pair(reward=RewardConfig(lam=0.02)):
+REWARD = RewardConfig(lam=0.02)
+
+
+def _pair(reward=REWARD):
     loc, cache, eps, prompt = _world()
     vec = ActiveGeoVectorEnv(loc, cache, eps, prompt, SAT, num_envs=N, reward=reward, sequential=True)
     index = [torch.arange(j, len(eps), N) for j in range(N)]

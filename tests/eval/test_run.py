@@ -7,9 +7,9 @@ import torch
 
 from activegeo.cli.main import main
 from activegeo.data.dataset import GeoDataset
-from activegeo.geometry import boxes as bx
 from activegeo.eval.policies import make_policy
 from activegeo.eval.run import evaluate, miou_by_step, subsample
+from activegeo.geometry import boxes as bx
 from activegeo.models.checkpoint import save_localizer
 from activegeo.models.feature_cache import FeatureCache
 from activegeo.models.localizer import build_localizer

@@ -11,7 +11,12 @@ from safetensors.torch import load_file
 
 from activegeo.models.checkpoint import load_localizer, save_localizer
 from activegeo.train.common import STATE_FILE, latest_checkpoint
-from activegeo.train.localizer import LocalizerTrainConfig, load_trained_localizer, schedule, train_localizer
+from activegeo.train.localizer import (
+    LocalizerTrainConfig,
+    load_trained_localizer,
+    schedule,
+    train_localizer,
+)
 from activegeo.utils.errors import UserError
 
 transformers = pytest.importorskip("transformers")

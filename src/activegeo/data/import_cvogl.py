@@ -38,7 +38,13 @@ import torch
 from PIL import Image
 from tqdm import tqdm
 
-from activegeo.data.dataset import DEFAULT_NUM_VIEWS, FORMAT, FORMAT_VERSION, check_relative_path, decode_image
+from activegeo.data.dataset import (
+    DEFAULT_NUM_VIEWS,
+    FORMAT,
+    FORMAT_VERSION,
+    check_relative_path,
+    decode_image,
+)
 from activegeo.utils.errors import UserError
 from activegeo.utils.io import atomic_write_json, atomic_write_jsonl, sha256_file
 

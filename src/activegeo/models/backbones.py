@@ -63,6 +63,15 @@ class _ConvBlock(nn.Module):
         return x + y if self.residual else y
 
 
+def conv_stack(widths: tuple[int, int, int], extra_blocks: int) -> nn.Sequential:
+    """Three stride-2 conv blocks to ``widths`` (total stride 8), then ``extra_blocks``
+    residual blocks: ``(B, 3, H, W)`` -> ``(B, widths[2], H/8, W/8)``."""
+    w0, w1, w2 = widths
+    layers = [_ConvBlock(3, w0, 2), _ConvBlock(w0, w1, 2), _ConvBlock(w1, w2, 2)]
+    layers += [_ConvBlock(w2, w2, 1) for _ in range(extra_blocks)]
+    return nn.Sequential(*layers)
+
+
 class SmallCNN(nn.Module):
     """Three stride-2 conv stages (total stride 8), ``extra_blocks`` residual 3x3 blocks at
     the final resolution, 1x1 to ``d``.
@@ -74,11 +83,8 @@ class SmallCNN(nn.Module):
 
     def __init__(self, d: int, widths: tuple[int, int, int] = (16, 32, 48), extra_blocks: int = 1):
         super().__init__()
-        w0, w1, w2 = widths
-        layers = [_ConvBlock(3, w0, 2), _ConvBlock(w0, w1, 2), _ConvBlock(w1, w2, 2)]
-        layers += [_ConvBlock(w2, w2, 1) for _ in range(extra_blocks)]
-        self.body = nn.Sequential(*layers)
-        self.proj = nn.Conv2d(w2, d, 1)
+        self.body = conv_stack(widths, extra_blocks)
+        self.proj = nn.Conv2d(widths[2], d, 1)
         self.dim = d
 
     def grid(self, px: int) -> tuple[int, int]:

@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from activegeo.models.backbones import SmallCNN, _ConvBlock, _flatten_with_pos
+from activegeo.models.backbones import SmallCNN, _flatten_with_pos, conv_stack
 
 
 class ReidBody(nn.Module):
@@ -31,11 +31,8 @@ class ReidBody(nn.Module):
 
     def __init__(self, e: int = 64, widths: tuple[int, int, int] = (48, 96, 128), extra_blocks: int = 2):
         super().__init__()
-        w0, w1, w2 = widths
-        layers = [_ConvBlock(3, w0, 2), _ConvBlock(w0, w1, 2), _ConvBlock(w1, w2, 2)]
-        layers += [_ConvBlock(w2, w2, 1) for _ in range(extra_blocks)]
-        self.body = nn.Sequential(*layers)
-        self.head = nn.Conv2d(w2, e, 1)
+        self.body = conv_stack(widths, extra_blocks)
+        self.head = nn.Conv2d(widths[2], e, 1)
         self.dim = e
 
     def feature_map(self, images: torch.Tensor) -> torch.Tensor:
