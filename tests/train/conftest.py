@@ -3,6 +3,7 @@ policy trainers' tests: training one would cost more than the tests themselves."
 
 from __future__ import annotations
 
+import socket
 from pathlib import Path
 
 import pytest
@@ -53,3 +54,12 @@ def sft_run(tiny_dataset, tiny_localizer, oracle_run, tmp_path_factory) -> Path:
     train_sft(SFTConfig(oracle=str(oracle_run), localizer=str(tiny_localizer), data=str(tiny_dataset),
                         out=str(out), **{**schedule("tiny"), "epochs": 4}), progress=False)
     return out
+
+
+@pytest.fixture
+def master_port() -> int:
+    """A TCP port free on this machine now, for torchrun's rendezvous (a fixed one collides
+    with another test run on the same machine)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]

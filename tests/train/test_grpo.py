@@ -89,10 +89,10 @@ def test_selection_keeps_views_at_most_the_sft_policys():
 
 
 @pytest.mark.skipif(not Path(TORCHRUN).exists(), reason="torchrun not installed")
-def test_two_process_gloo_run(tiny_dataset, tiny_localizer, sft_run, tmp_path):
+def test_two_process_gloo_run(tiny_dataset, tiny_localizer, sft_run, tmp_path, master_port):
     out = tmp_path / "ddp"
     proc = subprocess.run(
-        [TORCHRUN, "--nproc_per_node=2", "--master_port=29751", "-m", "activegeo.cli.main", "train", "grpo",
+        [TORCHRUN, "--nproc_per_node=2", f"--master_port={master_port}", "-m", "activegeo.cli.main", "train", "grpo",
          "--sft", str(sft_run), "--localizer", str(tiny_localizer), "--data", str(tiny_dataset),
          "--out", str(out), "--preset", "tiny", "--no-progress"],
         capture_output=True, text=True, timeout=240, env={**os.environ, "OMP_NUM_THREADS": "1"})

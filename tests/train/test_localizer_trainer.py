@@ -122,12 +122,12 @@ def test_nan_loss_stops_and_keeps_last_good_checkpoint(tiny_dataset, tmp_path, m
 
 @pytest.mark.skipif(shutil.which("torchrun") is None and not Path(sys.executable).with_name("torchrun").exists(),
                     reason="torchrun not installed")
-def test_two_process_gloo_run(tiny_dataset, tmp_path):
+def test_two_process_gloo_run(tiny_dataset, tmp_path, master_port):
     torchrun = shutil.which("torchrun") or str(Path(sys.executable).with_name("torchrun"))
     out = tmp_path / "ddp"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.run(
-        [torchrun, "--nproc_per_node=2", "--master_port=29731", "-m", "activegeo.cli.main", "train",
+        [torchrun, "--nproc_per_node=2", f"--master_port={master_port}", "-m", "activegeo.cli.main", "train",
          "localizer", "--data", str(tiny_dataset), "--out", str(out), "--preset", "tiny", "--steps", "4",
          "--checkpoint-every", "2", "--no-progress"],
         capture_output=True, text=True, timeout=240, env=env)

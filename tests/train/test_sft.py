@@ -120,10 +120,10 @@ def test_refuses_trajectories_of_another_localizer(tiny_dataset, oracle_run, tmp
 
 
 @pytest.mark.skipif(not Path(TORCHRUN).exists(), reason="torchrun not installed")
-def test_two_process_gloo_run(tiny_dataset, tiny_localizer, oracle_run, tmp_path):
+def test_two_process_gloo_run(tiny_dataset, tiny_localizer, oracle_run, tmp_path, master_port):
     out = tmp_path / "ddp"
     proc = subprocess.run(
-        [TORCHRUN, "--nproc_per_node=2", "--master_port=29741", "-m", "activegeo.cli.main", "train", "sft",
+        [TORCHRUN, "--nproc_per_node=2", f"--master_port={master_port}", "-m", "activegeo.cli.main", "train", "sft",
          "--oracle", str(oracle_run), "--localizer", str(tiny_localizer), "--data", str(tiny_dataset),
          "--out", str(out), "--preset", "tiny", "--epochs", "2", "--no-progress"],
         capture_output=True, text=True, timeout=240, env={**os.environ, "OMP_NUM_THREADS": "1"})
