@@ -20,10 +20,10 @@ import torch
 from activegeo.data.dataset import GeoDataset
 from activegeo.eval.policies import make_policy
 from activegeo.eval.run import evaluate, subsample
+from activegeo.models.checkpoint import load_trained_localizer
 from activegeo.models.feature_cache import FeatureCache
 from activegeo.models.localizer import build_localizer
 from activegeo.models.tokenizer import WordTokenizer
-from activegeo.train.localizer import load_trained_localizer
 
 
 def main() -> None:

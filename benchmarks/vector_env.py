@@ -22,10 +22,10 @@ from gymnasium.vector import SyncVectorEnv
 from activegeo.data.dataset import GeoDataset
 from activegeo.env import ActiveGeoEnv, ActiveGeoVectorEnv
 from activegeo.eval.run import episode_specs, prompt_batch, subsample
+from activegeo.models.checkpoint import load_trained_localizer
 from activegeo.models.feature_cache import FeatureCache
 from activegeo.models.localizer import build_localizer
 from activegeo.models.tokenizer import WordTokenizer
-from activegeo.train.localizer import load_trained_localizer
 
 
 def _actions(rng: np.random.Generator, masks: np.ndarray) -> np.ndarray:

@@ -20,8 +20,8 @@ import torch
 
 from activegeo.data.dataset import GeoDataset
 from activegeo.eval.run import evaluate
+from activegeo.models.checkpoint import load_trained_localizer
 from activegeo.rollout.engine import STOP
-from activegeo.train.localizer import load_trained_localizer
 
 
 class LookaheadRecorder:

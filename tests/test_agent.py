@@ -7,12 +7,12 @@ import torch
 from activegeo.agent import Agent
 from activegeo.data.dataset import GeoDataset
 from activegeo.eval.run import evaluate
-from activegeo.models.checkpoint import save_localizer
+from activegeo.models.checkpoint import checkpoint_dir, save_localizer
 from activegeo.models.localizer import build_localizer
 from activegeo.models.tokenizer import WordTokenizer
 from activegeo.policy.policy import ActionPolicy, PolicyConfig
 from activegeo.rollout.policies import LearnedPolicy
-from activegeo.train.common import checkpoint_dir, publish_checkpoint
+from activegeo.train.common import publish_checkpoint
 from activegeo.utils.errors import UserError
 
 TINY = {"d": 32, "ffn": 64, "num_queries": 4, "decoder_layers": 1, "cnn_widths": [8, 16, 32]}

@@ -20,13 +20,13 @@ import torch
 from PIL import Image
 
 from activegeo.geometry.boxes import denormalize, normalize
+from activegeo.models.checkpoint import load_trained_localizer
 from activegeo.models.feature_cache import SceneFeatures, images_to_tensor
 from activegeo.models.prompt_encoder import make_prompt_batch
+from activegeo.policy.checkpoint import load_trained_policy
 from activegeo.policy.policy import ActionPolicy
 from activegeo.rollout.engine import EpisodeSpec, run_episodes
 from activegeo.rollout.policies import LearnedPolicy
-from activegeo.train.localizer import load_trained_localizer
-from activegeo.train.sft import load_trained_policy
 from activegeo.utils.errors import UserError
 
 _SCENE = "query"

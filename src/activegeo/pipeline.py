@@ -183,8 +183,8 @@ class Workspace:
         from activegeo.data.dataset import GeoDataset
         from activegeo.eval.policies import BUILTIN, make_policy
         from activegeo.eval.run import evaluate, write_results
+        from activegeo.models.checkpoint import load_trained_localizer
         from activegeo.models.feature_cache import FeatureCache
-        from activegeo.train.localizer import load_trained_localizer
 
         out = self.eval_path(name)
         if (out / "metrics.json").is_file():

@@ -7,10 +7,10 @@ import torch
 
 from activegeo.data.dataset import GeoDataset
 from activegeo.env import ENV_ID, ActiveGeoVectorEnv
-from activegeo.models.checkpoint import save_localizer
+from activegeo.models.checkpoint import checkpoint_dir, save_localizer
 from activegeo.models.localizer import build_localizer
 from activegeo.models.tokenizer import WordTokenizer
-from activegeo.train.common import checkpoint_dir, publish_checkpoint
+from activegeo.train.common import publish_checkpoint
 from activegeo.utils.errors import UserError
 
 TINY = {"d": 32, "ffn": 64, "num_queries": 4, "decoder_layers": 1, "cnn_widths": [8, 16, 32]}

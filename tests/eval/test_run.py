@@ -10,11 +10,11 @@ from activegeo.data.dataset import GeoDataset
 from activegeo.eval.policies import make_policy
 from activegeo.eval.run import evaluate, miou_by_step, subsample
 from activegeo.geometry import boxes as bx
-from activegeo.models.checkpoint import save_localizer
+from activegeo.models.checkpoint import checkpoint_dir, save_localizer
 from activegeo.models.feature_cache import FeatureCache
 from activegeo.models.localizer import build_localizer
 from activegeo.models.tokenizer import WordTokenizer
-from activegeo.train.common import checkpoint_dir, publish_checkpoint
+from activegeo.train.common import publish_checkpoint
 
 TINY = {"d": 32, "ffn": 64, "num_queries": 4, "decoder_layers": 1, "cnn_widths": [8, 16, 32],
         "uav_px": 32, "sat_px": 48}

@@ -19,8 +19,7 @@ from PIL import Image
 from safetensors.torch import load_file
 
 from activegeo.data.dataset import GeoDataset
-from activegeo.models.checkpoint import read_checkpoint
-from activegeo.train.common import latest_checkpoint
+from activegeo.models.checkpoint import latest_checkpoint, read_checkpoint
 from activegeo.utils.io import sha256_file
 
 # the hand-written dataset writer of the reader tests

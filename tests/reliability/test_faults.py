@@ -27,7 +27,7 @@ import torch
 from safetensors.torch import load_file
 
 import activegeo
-from activegeo.train.common import latest_checkpoint
+from activegeo.models.checkpoint import latest_checkpoint
 from activegeo.utils.errors import UserError
 
 pytestmark = pytest.mark.faults

@@ -15,9 +15,9 @@ from safetensors.torch import load_file, save_file
 
 from activegeo.cli.main import main
 from activegeo.data.dataset import GeoDataset
-from activegeo.models.checkpoint import load_localizer
+from activegeo.models.checkpoint import latest_checkpoint, load_localizer
 from activegeo.policy.policy import ActionPolicy
-from activegeo.train.common import latest_checkpoint, publish_checkpoint
+from activegeo.train.common import publish_checkpoint
 from activegeo.utils.errors import UserError
 from activegeo.utils.io import atomic_write_json, sha256_file
 

@@ -9,10 +9,10 @@ import pytest
 import torch
 
 from activegeo.data.dataset import GeoDataset
-from activegeo.models.checkpoint import save_localizer
+from activegeo.models.checkpoint import checkpoint_dir, save_localizer
 from activegeo.models.localizer import build_localizer
 from activegeo.models.tokenizer import WordTokenizer
-from activegeo.train.common import checkpoint_dir, publish_checkpoint
+from activegeo.train.common import publish_checkpoint
 
 TINY_LOCALIZER = {"d": 16, "heads": 2, "ffn": 32, "num_queries": 4, "decoder_layers": 1,
                   "cnn_widths": [8, 8, 16], "cnn_extra_blocks": 0}

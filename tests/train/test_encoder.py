@@ -7,11 +7,10 @@ import pytest
 import torch
 
 from activegeo.data.dataset import GeoDataset, TargetViewDataset
-from activegeo.models.checkpoint import load_localizer
+from activegeo.models.checkpoint import load_localizer, model_dir
 from activegeo.models.reid import ReidBody, point_cell
 from activegeo.pipeline import merge_reid
 from activegeo.train import encoder as encoder_trainer
-from activegeo.train.common import model_dir
 from activegeo.train.encoder import (
     CorrespondencePairs,
     EncoderTrainConfig,

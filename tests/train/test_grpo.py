@@ -13,9 +13,10 @@ import pytest
 import torch
 
 from activegeo.data.dataset import GeoDataset
+from activegeo.models.checkpoint import latest_checkpoint, load_trained_localizer
 from activegeo.models.feature_cache import FeatureCache
+from activegeo.policy.checkpoint import load_trained_policy
 from activegeo.rollout.rewards import RewardConfig, episode_rewards
-from activegeo.train.common import latest_checkpoint
 from activegeo.train.grpo import (
     GRPOConfig,
     decision_batch,
@@ -24,9 +25,7 @@ from activegeo.train.grpo import (
     select_entry,
     train_grpo,
 )
-from activegeo.train.localizer import load_trained_localizer
 from activegeo.train.oracle import episode_set
-from activegeo.train.sft import load_trained_policy
 
 TORCHRUN = shutil.which("torchrun") or str(Path(sys.executable).with_name("torchrun"))
 LOGGED = ("charts/reward_mean", "charts/zero_var_groups", "losses/approx_kl", "charts/clipfrac", "charts/avg_views")

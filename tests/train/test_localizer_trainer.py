@@ -12,7 +12,7 @@ import torch
 from safetensors.torch import load_file
 
 import activegeo.train.localizer as trainer
-from activegeo.train.common import latest_checkpoint
+from activegeo.models.checkpoint import latest_checkpoint
 from activegeo.train.localizer import LocalizerTrainConfig, schedule, train_localizer
 from activegeo.utils.errors import UserError
 

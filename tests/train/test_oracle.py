@@ -8,10 +8,10 @@ import torch
 
 import activegeo.train.oracle as oracle_mod
 from activegeo.data.dataset import GeoDataset
+from activegeo.models.checkpoint import load_trained_localizer
 from activegeo.models.feature_cache import FeatureCache
 from activegeo.rollout.engine import run_episodes
 from activegeo.rollout.policies import OraclePolicy
-from activegeo.train.localizer import load_trained_localizer
 from activegeo.train.oracle import (
     OracleConfig,
     episode_prompt_specs,

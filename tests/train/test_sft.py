@@ -14,9 +14,9 @@ from safetensors.torch import load_file
 
 import activegeo.train.sft as sft_mod
 from activegeo.data.dataset import GeoDataset
+from activegeo.models.checkpoint import latest_checkpoint, load_trained_localizer
 from activegeo.models.feature_cache import FeatureCache
-from activegeo.train.common import DistContext, latest_checkpoint
-from activegeo.train.localizer import load_trained_localizer
+from activegeo.train.common import DistContext
 from activegeo.train.oracle import select_episodes
 from activegeo.train.sft import (
     SFTConfig,

@@ -37,9 +37,9 @@ def _run(args: argparse.Namespace) -> int:
     from activegeo.data.dataset import GeoDataset
     from activegeo.eval.policies import make_policy
     from activegeo.eval.run import evaluate, write_results
+    from activegeo.models.checkpoint import load_trained_localizer
     from activegeo.models.feature_cache import FeatureCache
     from activegeo.models.prompt_encoder import parse_prompt_spec
-    from activegeo.train.localizer import load_trained_localizer
     from activegeo.utils.precision import resolve_precision
 
     parse_prompt_spec(args.prompt)

@@ -15,10 +15,10 @@ import numpy as np
 
 from activegeo.data.dataset import GeoDataset
 from activegeo.eval.run import episode_specs, prompt_batch, subsample
+from activegeo.models.checkpoint import load_trained_localizer
 from activegeo.models.feature_cache import FeatureCache
 from activegeo.models.prompt_encoder import PromptBatch, parse_prompt_spec
 from activegeo.rollout.engine import EpisodeSpec
-from activegeo.train.localizer import load_trained_localizer
 from activegeo.utils.errors import UserError
 
 

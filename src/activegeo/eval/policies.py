@@ -11,6 +11,7 @@ from pathlib import Path
 
 from activegeo.data.dataset import GeoDataset
 from activegeo.models.feature_cache import FeatureCache
+from activegeo.policy.checkpoint import load_trained_policy
 from activegeo.rollout.policies import (
     FixedKPolicy,
     LearnedPolicy,
@@ -19,7 +20,6 @@ from activegeo.rollout.policies import (
     RandomPolicy,
     choose_best_order,
 )
-from activegeo.train.sft import load_trained_policy
 from activegeo.utils.errors import UserError
 
 BUILTIN = ("passive", "fixed-k", "random", "best-order", "oracle")

@@ -17,6 +17,15 @@ Every file is written atomically; ``config.json`` last, so a folder with a confi
 has the weights it names.  Loading refuses a missing or truncated file, another kind or
 architecture, and wrong-shaped or wrong-dtype tensors, each with one UserError line that
 names the file.
+
+A training *run* folder holds such checkpoints behind a pointer::
+
+    <run>/latest.json        {"step", "dir", "done"}: the newest complete checkpoint
+    <run>/ckpt-XXXXXXX/      one checkpoint (weights + training state)
+    <run>/train_config.json  the run's resolved settings
+
+:func:`load_trained_localizer` opens the checkpoint a run serves; trainers write the layout
+(``activegeo.train.common.publish_checkpoint``).
 """
 
 from __future__ import annotations
@@ -34,6 +43,7 @@ from activegeo.utils.io import atomic_path, atomic_write_json, read_json, sha256
 
 FORMAT, FORMAT_VERSION = "activegeo-checkpoint", 1
 CONFIG, WEIGHTS, VOCAB = "config.json", "model.safetensors", "vocab.json"
+LATEST_FILE, CONFIG_FILE = "latest.json", "train_config.json"
 
 
 def save_checkpoint(directory: str | Path, model: torch.nn.Module, kind: str, config: dict,
@@ -167,3 +177,41 @@ def load_localizer(directory: str | Path, device="cpu", **overrides):
     if tokenizer is None and loc.config.get("text_backbone") == "clip":
         tokenizer = HFTokenizer(loc.config["clip_path"])
     return loc.to(device), tokenizer, meta.get("extra", {})
+
+
+# --- run folders ---------------------------------------------------------------------------
+def checkpoint_dir(run_dir: str | Path, step: int) -> Path:
+    return Path(run_dir) / f"ckpt-{step:07d}"
+
+
+def latest_checkpoint(run_dir: str | Path) -> tuple[Path, dict] | None:
+    """(folder, pointer) of the newest published checkpoint of a run, or None."""
+    pointer = Path(run_dir) / LATEST_FILE
+    if not pointer.is_file():
+        return None
+    info = read_json(pointer)
+    folder = Path(run_dir) / str(info.get("dir", ""))
+    if not folder.is_dir() or folder.parent != Path(run_dir):
+        raise UserError(f"points at a missing checkpoint folder {info.get('dir')!r}", pointer)
+    return folder, info
+
+
+def model_dir(run_dir: str | Path) -> Path:
+    """The weights folder of a finished (or the newest) checkpoint of a run."""
+    found = latest_checkpoint(run_dir)
+    if found is None:
+        raise UserError("not a training run (no latest.json)", run_dir)
+    return found[0]
+
+
+def read_run_config(run_dir: str | Path) -> dict:
+    """A run's ``train_config.json`` ({} when it has none, e.g. a hand-made folder)."""
+    path = Path(run_dir) / CONFIG_FILE
+    return read_json(path) if path.is_file() else {}
+
+
+def load_trained_localizer(run: str | Path, device="cpu", **overrides):
+    """(localizer in eval mode, tokenizer, train config dict) of a finished or newest run."""
+    loc, tok, _ = load_localizer(model_dir(run), device=device, **overrides)
+    loc.eval()
+    return loc, tok, read_run_config(run)

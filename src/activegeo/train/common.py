@@ -22,12 +22,11 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
+from activegeo.models.checkpoint import CONFIG_FILE, LATEST_FILE, checkpoint_dir
 from activegeo.utils.errors import UserError
-from activegeo.utils.io import atomic_path, atomic_write_json, read_json
+from activegeo.utils.io import atomic_path, atomic_write_json
 
 STATE_FILE = "train_state.pt"
-CONFIG_FILE = "train_config.json"
-LATEST_FILE = "latest.json"
 
 
 @dataclass
@@ -156,12 +155,8 @@ def save_config(run_dir: Path, config: Any) -> None:
     atomic_write_json(Path(run_dir) / CONFIG_FILE, _jsonable(obj))
 
 
-def load_config(run_dir: Path) -> dict:
-    return read_json(Path(run_dir) / CONFIG_FILE)
 
 
-def checkpoint_dir(run_dir: Path, step: int) -> Path:
-    return Path(run_dir) / f"ckpt-{step:07d}"
 
 
 def publish_checkpoint(run_dir: Path, step: int, done: bool = False) -> None:
@@ -178,24 +173,8 @@ def publish_checkpoint(run_dir: Path, step: int, done: bool = False) -> None:
             shutil.rmtree(old, ignore_errors=True)
 
 
-def latest_checkpoint(run_dir: Path) -> tuple[Path, dict] | None:
-    """(folder, pointer) of the newest published checkpoint of a run, or None."""
-    pointer = Path(run_dir) / LATEST_FILE
-    if not pointer.is_file():
-        return None
-    info = read_json(pointer)
-    folder = Path(run_dir) / str(info.get("dir", ""))
-    if not folder.is_dir() or folder.parent != Path(run_dir):
-        raise UserError(f"points at a missing checkpoint folder {info.get('dir')!r}", pointer)
-    return folder, info
 
 
-def model_dir(run_dir: Path) -> Path:
-    """The weights folder of a finished (or the newest) checkpoint of a run."""
-    found = latest_checkpoint(run_dir)
-    if found is None:
-        raise UserError("not a training run (no latest.json)", run_dir)
-    return found[0]
 
 
 def _jsonable(obj):

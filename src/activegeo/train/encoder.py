@@ -22,17 +22,21 @@ import torch
 from tqdm import tqdm
 
 from activegeo.data.dataset import GeoDataset, TargetViewDataset, to_tensor
-from activegeo.models.checkpoint import load_state_strict, read_checkpoint, save_checkpoint
+from activegeo.models.checkpoint import (
+    checkpoint_dir,
+    latest_checkpoint,
+    load_state_strict,
+    model_dir,
+    read_checkpoint,
+    save_checkpoint,
+)
 from activegeo.models.reid import ReidBody, cell_infonce, point_cell
 from activegeo.train.common import (
     DistContext,
     ScalarLogger,
     check_finite,
-    checkpoint_dir,
     init_distributed,
-    latest_checkpoint,
     load_training_state,
-    model_dir,
     publish_checkpoint,
     save_config,
     save_training_state,

@@ -34,7 +34,9 @@ import torch
 from tqdm import tqdm
 
 from activegeo.data.dataset import GeoDataset
+from activegeo.models.checkpoint import checkpoint_dir, load_trained_localizer
 from activegeo.models.feature_cache import FeatureCache
+from activegeo.policy.checkpoint import load_trained_policy
 from activegeo.policy.policy import ActionPolicy
 from activegeo.rollout.engine import Decision, EpisodeRecord, StepContext, run_episodes
 from activegeo.rollout.rewards import RewardConfig, episode_rewards, returns_to_go
@@ -42,7 +44,6 @@ from activegeo.train.common import (
     DistContext,
     ScalarLogger,
     check_finite,
-    checkpoint_dir,
     init_distributed,
     load_training_state,
     publish_checkpoint,
@@ -51,14 +52,12 @@ from activegeo.train.common import (
     warmup_cosine,
 )
 from activegeo.train.grpo_math import group_standardize, grpo_loss, zero_variance_share
-from activegeo.train.localizer import load_trained_localizer
 from activegeo.train.oracle import EpisodeSet, episode_set, select_episodes
 from activegeo.train.sft import (
     average_gradients,
     best_entry,
     check_fresh_or_resume,
     closed_loop,
-    load_trained_policy,
     record_selection,
 )
 from activegeo.utils.errors import UserError

@@ -24,7 +24,13 @@ from tqdm import tqdm
 from activegeo.data.dataset import GeoDataset, TargetViewDataset
 from activegeo.models.augment import augment_batch
 from activegeo.models.baselines import kmeans_anchors, needs_anchors
-from activegeo.models.checkpoint import load_localizer, save_localizer
+from activegeo.models.checkpoint import (
+    checkpoint_dir,
+    latest_checkpoint,
+    load_localizer,
+    model_dir,
+    save_localizer,
+)
 from activegeo.models.feature_cache import FeatureCache
 from activegeo.models.losses import multiview_loss, reid_loss, single_view_loss
 from activegeo.models.prompt_encoder import make_prompt_batch
@@ -41,11 +47,8 @@ from activegeo.train.common import (
     DistContext,
     ScalarLogger,
     check_finite,
-    checkpoint_dir,
     init_distributed,
-    latest_checkpoint,
     load_training_state,
-    model_dir,
     publish_checkpoint,
     save_config,
     save_training_state,
@@ -53,7 +56,6 @@ from activegeo.train.common import (
     warmup_cosine,
 )
 from activegeo.utils.errors import UserError
-from activegeo.utils.io import read_json
 from activegeo.utils.precision import autocast, resolve_precision, to_fp32
 from activegeo.utils.seeding import seed_everything
 
@@ -386,11 +388,3 @@ def _save(run: Path, step: int, loc, tok, opt, sched, ctx: DistContext, done: bo
         publish_checkpoint(run, step, done=done)
     ctx.barrier()
 
-
-def load_trained_localizer(run: str | Path, device="cpu", **overrides):
-    """(localizer in eval mode, tokenizer, train config dict) of a finished or newest run."""
-    run = Path(run)
-    loc, tok, _ = load_localizer(model_dir(run), device=device, **overrides)
-    loc.eval()
-    cfg_path = run / "train_config.json"
-    return loc, tok, read_json(cfg_path) if cfg_path.is_file() else {}

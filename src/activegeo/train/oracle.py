@@ -40,6 +40,7 @@ from tqdm import tqdm
 
 from activegeo.data.dataset import Episode, GeoDataset
 from activegeo.eval.metrics import summarize
+from activegeo.models.checkpoint import load_trained_localizer, model_dir
 from activegeo.models.feature_cache import FeatureCache
 from activegeo.models.prompt_encoder import PromptBatch, make_prompt_batch, parse_prompt_spec
 from activegeo.rollout.engine import MAX_OBSERVATIONS, EpisodeRecord, EpisodeSpec, run_episodes
@@ -49,10 +50,8 @@ from activegeo.train.common import (
     CONFIG_FILE,
     DistContext,
     init_distributed,
-    model_dir,
     save_config,
 )
-from activegeo.train.localizer import load_trained_localizer
 from activegeo.utils.errors import UserError
 from activegeo.utils.io import atomic_path, atomic_write_json, read_json
 from activegeo.utils.precision import resolve_precision

@@ -29,36 +29,32 @@ from tqdm import tqdm
 
 from activegeo.data.dataset import Episode, GeoDataset
 from activegeo.eval.run import evaluate
+from activegeo.models.checkpoint import checkpoint_dir, latest_checkpoint, load_trained_localizer
 from activegeo.models.feature_cache import FeatureCache
+from activegeo.policy.checkpoint import BEST_DIR
 from activegeo.policy.policy import ActionPolicy, PolicyConfig, sft_loss
 from activegeo.rollout.policies import LearnedPolicy
 from activegeo.train.common import (
-    CONFIG_FILE,
     DistContext,
     ScalarLogger,
     check_finite,
-    checkpoint_dir,
     init_distributed,
-    latest_checkpoint,
     load_training_state,
-    model_dir,
     publish_checkpoint,
     save_config,
     save_training_state,
     warmup_cosine,
 )
-from activegeo.train.localizer import load_trained_localizer
 from activegeo.train.oracle import (
     load_trajectories,
     localizer_identity,
     select_episodes,
 )
 from activegeo.utils.errors import UserError
-from activegeo.utils.io import atomic_write_json, read_json
+from activegeo.utils.io import atomic_write_json
 from activegeo.utils.precision import resolve_precision
 from activegeo.utils.seeding import derive_seed, seed_everything
 
-BEST_DIR = "best"
 METRICS_FILE = "metrics.json"
 
 
@@ -155,16 +151,6 @@ def closed_loop(loc, tok, ds: GeoDataset, episodes: list[Episode], policy: Actio
 def best_entry(history: list[dict]) -> dict:
     """SFT's rule: the highest val mIoU; ties (to 1e-9) go to fewer views, then the earlier."""
     return max(history, key=lambda h: (round(h["miou"], 9), -h["avg_views"], -h["step"]))
-
-
-def load_trained_policy(run: str | Path, device="cpu") -> tuple[ActionPolicy, dict]:
-    """(selected policy in eval mode, the run's train config) of an SFT or GRPO run: the
-    ``best`` folder, or the newest checkpoint when there is none yet."""
-    run = Path(run)
-    folder = run / BEST_DIR if (run / BEST_DIR).is_dir() else model_dir(run)
-    policy = ActionPolicy.load(folder, device=device).eval()
-    cfg = read_json(run / CONFIG_FILE) if (run / CONFIG_FILE).is_file() else {}
-    return policy, cfg
 
 
 def check_fresh_or_resume(run: Path, resume: bool) -> tuple[Path, dict] | None:
