@@ -10,13 +10,9 @@ from activegeo.data.dataset import GeoDataset
 from activegeo.eval.policies import make_policy
 from activegeo.eval.run import evaluate
 from activegeo.models.baselines import DetGeoStyle, ReCOTStyle
+from activegeo.models.checkpoint import load_trained_localizer
 from activegeo.models.registry import merge_settings
-from activegeo.train.localizer import (
-    LocalizerTrainConfig,
-    load_trained_localizer,
-    schedule,
-    train_localizer,
-)
+from activegeo.train.localizer import LocalizerTrainConfig, schedule, train_localizer
 from activegeo.utils.errors import UserError
 
 

@@ -11,6 +11,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+import activegeo.train.common as common
 import activegeo.train.localizer as trainer
 from activegeo.models.checkpoint import latest_checkpoint
 from activegeo.train.localizer import LocalizerTrainConfig, schedule, train_localizer
@@ -52,7 +53,7 @@ def test_resume_after_interruption_gives_the_same_weights(tiny_dataset, tmp_path
     full = tmp_path / "full"
     train_localizer(_cfg(tiny_dataset, full, steps=20, checkpoint_every=10), progress=False)
 
-    real_check = trainer.check_finite
+    real_check = common.check_finite
 
     def crash_at_13(loss, step, run):
         if step == 13:
@@ -60,11 +61,11 @@ def test_resume_after_interruption_gives_the_same_weights(tiny_dataset, tmp_path
         real_check(loss, step, run)
 
     part = tmp_path / "part"
-    monkeypatch.setattr(trainer, "check_finite", crash_at_13)
+    monkeypatch.setattr(common, "check_finite", crash_at_13)
     with pytest.raises(UserError, match="simulated crash"):
         train_localizer(_cfg(tiny_dataset, part, steps=20, checkpoint_every=10), progress=False)
     assert latest_checkpoint(part)[1]["step"] == 10
-    monkeypatch.setattr(trainer, "check_finite", real_check)
+    monkeypatch.setattr(common, "check_finite", real_check)
     with pytest.raises(UserError, match="pass --resume"):
         train_localizer(_cfg(tiny_dataset, part, steps=20, checkpoint_every=10), progress=False)
     train_localizer(_cfg(tiny_dataset, part, steps=20, checkpoint_every=10, resume=True), progress=False)

@@ -12,17 +12,17 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-import activegeo.train.sft as sft_mod
+import activegeo.train.common as common
 from activegeo.data.dataset import GeoDataset
 from activegeo.models.checkpoint import latest_checkpoint, load_trained_localizer
 from activegeo.models.feature_cache import FeatureCache
+from activegeo.policy.checkpoint import load_trained_policy
 from activegeo.train.common import DistContext
 from activegeo.train.oracle import select_episodes
 from activegeo.train.sft import (
     SFTConfig,
     best_entry,
     closed_loop,
-    load_trained_policy,
     schedule,
     stop_balance_weight,
     train_sft,
@@ -75,7 +75,7 @@ def test_resume_after_interruption_gives_the_same_weights(tiny_dataset, tiny_loc
     full = tmp_path / "full"
     train_sft(_cfg(tiny_dataset, tiny_localizer, oracle_run, full), progress=False)
     steps_per_epoch = -(-json.loads((oracle_run / "trajectories.json").read_text())["decisions"] // 32)
-    real = sft_mod.check_finite
+    real = common.check_finite
 
     def crash_in_epoch_2(loss, step, run):
         if step == steps_per_epoch + 1:
@@ -83,11 +83,11 @@ def test_resume_after_interruption_gives_the_same_weights(tiny_dataset, tiny_loc
         real(loss, step, run)
 
     part = tmp_path / "part"
-    monkeypatch.setattr(sft_mod, "check_finite", crash_in_epoch_2)
+    monkeypatch.setattr(common, "check_finite", crash_in_epoch_2)
     with pytest.raises(UserError, match="simulated crash"):
         train_sft(_cfg(tiny_dataset, tiny_localizer, oracle_run, part), progress=False)
     assert latest_checkpoint(part)[1]["step"] == 1
-    monkeypatch.setattr(sft_mod, "check_finite", real)
+    monkeypatch.setattr(common, "check_finite", real)
     with pytest.raises(UserError, match="pass --resume"):
         train_sft(_cfg(tiny_dataset, tiny_localizer, oracle_run, part), progress=False)
     train_sft(_cfg(tiny_dataset, tiny_localizer, oracle_run, part, resume=True), progress=False)

@@ -14,6 +14,7 @@ import os
 import pickle
 import random
 import shutil
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -21,8 +22,9 @@ from typing import Any
 import numpy as np
 import torch
 import torch.distributed as dist
+from tqdm import tqdm
 
-from activegeo.models.checkpoint import CONFIG_FILE, LATEST_FILE, checkpoint_dir
+from activegeo.models.checkpoint import CONFIG_FILE, LATEST_FILE, checkpoint_dir, latest_checkpoint
 from activegeo.utils.errors import UserError
 from activegeo.utils.io import atomic_path, atomic_write_json
 
@@ -56,13 +58,26 @@ class DistContext:
         if self.distributed:
             dist.barrier()
 
-    def wrap(self, module: torch.nn.Module) -> torch.nn.Module:
-        """DDP-wrap a trainable module when distributed; the plain module otherwise."""
-        if not self.distributed:
-            return module
-        ids = [self.device.index] if self.device.type == "cuda" else None
-        # stage-specific modules (e.g. Attn_mv in stage single) get no gradient
-        return torch.nn.parallel.DistributedDataParallel(module, device_ids=ids, find_unused_parameters=True)
+    def average_gradients(self, params: list[torch.nn.Parameter]) -> None:
+        """All-reduce the mean gradient over ranks in one flat buffer (no-op single-process).
+
+        The one gradient sync of every trainer: it works for any method of a module (GRPO
+        re-scores through ``ActionPolicy.evaluate``, not ``forward``).  A parameter without a
+        gradient on every rank (e.g. Attn_mv in stage single) keeps ``grad = None``, so
+        AdamW skips it exactly as in a single process.
+        """
+        if not self.distributed or not params:
+            return
+        grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in params]
+        used = torch.tensor([p.grad is not None for p in params], dtype=grads[0].dtype, device=grads[0].device)
+        flat = torch.cat([g.reshape(-1) for g in grads] + [used])
+        dist.all_reduce(flat)
+        flat[: -len(params)] /= self.world_size
+        offset = 0
+        for p, n_used in zip(params, flat[-len(params):].tolist(), strict=True):
+            n = p.numel()
+            p.grad = flat[offset:offset + n].view_as(p).clone() if n_used > 0 else None
+            offset += n
 
 
 def init_distributed(device: str = "auto") -> DistContext:
@@ -82,10 +97,6 @@ def init_distributed(device: str = "auto") -> DistContext:
 def shutdown_distributed() -> None:
     if dist.is_initialized():
         dist.destroy_process_group()
-
-
-def unwrap(module: torch.nn.Module) -> torch.nn.Module:
-    return module.module if hasattr(module, "module") else module
 
 
 def warmup_cosine(optimizer: torch.optim.Optimizer, warmup: int, total: int, min_ratio: float = 0.05):
@@ -192,6 +203,47 @@ def check_finite(loss: torch.Tensor, step: int, run_dir: Path) -> None:
     if not torch.isfinite(loss).all():
         raise UserError(f"loss became {loss.item()} at step {step}; training stopped, "
                         f"the last good checkpoint is kept", run_dir)
+
+
+def start_or_resume(run_dir: Path, resume: bool) -> tuple[Path, dict] | None:
+    """(folder, pointer) of the checkpoint to resume from, None to start fresh; a run folder
+    that already holds a checkpoint is never overwritten without ``resume``."""
+    found = latest_checkpoint(run_dir) if Path(run_dir).is_dir() else None
+    if found is not None and not resume:
+        raise UserError("run folder already holds a checkpoint; pass --resume or pick another --out", run_dir)
+    return found
+
+
+def is_finished(found: tuple[Path, dict] | None) -> bool:
+    """Whether :func:`start_or_resume`'s checkpoint is a run's final one."""
+    return found is not None and bool(found[1].get("done"))
+
+
+def optimizer_step(loss: torch.Tensor, params: list[torch.nn.Parameter], opt, sched, grad_clip: float,
+                   ctx: DistContext, step: int, run_dir: Path) -> torch.Tensor:
+    """The one update of every trainer: finite check, backward, gradient mean over ranks,
+    clipping, optimizer and scheduler step.  Returns the gradient norm before clipping."""
+    check_finite(loss, step, run_dir)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    ctx.average_gradients(params)
+    grad_norm = torch.nn.utils.clip_grad_norm_(params, grad_clip)
+    opt.step()
+    sched.step()
+    return grad_norm
+
+
+@contextmanager
+def training_loop(run_dir: Path, ctx: DistContext, start: int, total: int, desc: str, progress: bool):
+    """``with training_loop(...) as (steps, logger)``: the progress bar over ``start..total``
+    (rank 0 only) and the scalar logger of a run, closed on the way out."""
+    logger = ScalarLogger(run_dir, enabled=ctx.is_main)
+    bar = tqdm(range(start, total), initial=start, total=total, desc=desc,
+               disable=not (progress and ctx.is_main), dynamic_ncols=True)
+    try:
+        yield bar, logger
+    finally:
+        logger.close()
 
 
 class ScalarLogger:

@@ -19,12 +19,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from activegeo.data.dataset import GeoDataset, TargetViewDataset, to_tensor
 from activegeo.models.checkpoint import (
     checkpoint_dir,
-    latest_checkpoint,
     load_state_strict,
     model_dir,
     read_checkpoint,
@@ -33,14 +31,15 @@ from activegeo.models.checkpoint import (
 from activegeo.models.reid import ReidBody, cell_infonce, point_cell
 from activegeo.train.common import (
     DistContext,
-    ScalarLogger,
-    check_finite,
     init_distributed,
+    is_finished,
     load_training_state,
+    optimizer_step,
     publish_checkpoint,
     save_config,
     save_training_state,
-    unwrap,
+    start_or_resume,
+    training_loop,
     warmup_cosine,
 )
 from activegeo.utils.errors import UserError
@@ -173,11 +172,9 @@ def train_encoder(cfg: EncoderTrainConfig, ctx: DistContext | None = None, progr
     """Train (or resume) one encoder run; returns the run folder. Rank 0 saves."""
     ctx = ctx or init_distributed()
     run = Path(cfg.out)
-    found = latest_checkpoint(run) if run.is_dir() else None
-    if found is not None and found[1].get("done") and cfg.resume:
+    found = start_or_resume(run, cfg.resume)
+    if is_finished(found):
         return run
-    if found is not None and not cfg.resume:
-        raise UserError("run folder already holds a checkpoint; pass --resume or pick another --out", run)
     precision = resolve_precision(cfg.precision, ctx.device)
     seed_everything(cfg.seed + ctx.rank)
     pairs = CorrespondencePairs(TargetViewDataset(GeoDataset(cfg.data, "train")), cfg.min_visibility)
@@ -185,46 +182,38 @@ def train_encoder(cfg: EncoderTrainConfig, ctx: DistContext | None = None, progr
     if found is not None:
         load_reid_body(found[0], into=body)
     body = body.to(ctx.device).train()
-    model = ctx.wrap(body)
-    opt = torch.optim.AdamW(body.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    params = list(body.parameters())
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = warmup_cosine(opt, cfg.warmup, cfg.steps)
     start = load_training_state(found[0], opt, sched)[0] if found is not None else 0
     if ctx.is_main:
         run.mkdir(parents=True, exist_ok=True)
         save_config(run, dataclasses.asdict(cfg) | {"world_size": ctx.world_size,
                                                     "precision_resolved": precision})
-    logger = ScalarLogger(run, enabled=ctx.is_main)
-    bar = tqdm(range(start, cfg.steps), initial=start, total=cfg.steps,
-               disable=not (progress and ctx.is_main), desc="train encoder", dynamic_ncols=True)
     t0 = time.time()
-    for step in bar:
-        b = pairs.batch(cfg.batch_size, cfg.seed, step, ctx.rank)
-        b = dataclasses.replace(b, views_a=b.views_a.to(ctx.device), views_b=b.views_b.to(ctx.device),
-                                sats=b.sats.to(ctx.device), cells=b.cells.to(ctx.device))
-        with autocast(precision, ctx.device):
-            terms = correspondence_loss(model, b, cfg.tau)
-        check_finite(terms["loss"], step, run)
-        opt.zero_grad(set_to_none=True)
-        terms["loss"].backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(body.parameters(), cfg.grad_clip)
-        opt.step()
-        sched.step()
-        if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps:
-            scalars = {f"losses/{k}": ctx.all_reduce_mean(v.detach()).item() for k, v in terms.items()}
-            scalars |= {"charts/lr": sched.get_last_lr()[0], "charts/grad_norm": float(grad_norm),
-                        "charts/steps_per_s": (step + 1 - start) / max(1e-9, time.time() - t0)}
-            logger.log(step + 1, scalars)
-            bar.set_postfix(loss=f"{scalars['losses/loss']:.3f}")
-        if (step + 1) % cfg.checkpoint_every == 0 or step + 1 == cfg.steps:
-            if ctx.is_main:
-                folder = checkpoint_dir(run, step + 1)
-                save_reid_body(folder, unwrap(model), extra={"step": step + 1})
-                save_training_state(folder, step + 1, opt, sched)
-                publish_checkpoint(run, step + 1, done=step + 1 == cfg.steps)
-            ctx.barrier()
+    with training_loop(run, ctx, start, cfg.steps, "train encoder", progress) as (bar, logger):
+        for step in bar:
+            b = pairs.batch(cfg.batch_size, cfg.seed, step, ctx.rank)
+            b = dataclasses.replace(b, views_a=b.views_a.to(ctx.device), views_b=b.views_b.to(ctx.device),
+                                    sats=b.sats.to(ctx.device), cells=b.cells.to(ctx.device))
+            with autocast(precision, ctx.device):
+                terms = correspondence_loss(body, b, cfg.tau)
+            grad_norm = optimizer_step(terms["loss"], params, opt, sched, cfg.grad_clip, ctx, step, run)
+            if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps:
+                scalars = {f"losses/{k}": ctx.all_reduce_mean(v.detach()).item() for k, v in terms.items()}
+                scalars |= {"charts/lr": sched.get_last_lr()[0], "charts/grad_norm": float(grad_norm),
+                            "charts/steps_per_s": (step + 1 - start) / max(1e-9, time.time() - t0)}
+                logger.log(step + 1, scalars)
+                bar.set_postfix(loss=f"{scalars['losses/loss']:.3f}")
+            if (step + 1) % cfg.checkpoint_every == 0 or step + 1 == cfg.steps:
+                if ctx.is_main:
+                    folder = checkpoint_dir(run, step + 1)
+                    save_reid_body(folder, body, extra={"step": step + 1})
+                    save_training_state(folder, step + 1, opt, sched)
+                    publish_checkpoint(run, step + 1, done=step + 1 == cfg.steps)
+                ctx.barrier()
     if start >= cfg.steps and ctx.is_main:
         publish_checkpoint(run, start, done=True)
-    logger.close()
     ctx.barrier()
     return run
 

@@ -31,7 +31,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from activegeo.data.dataset import GeoDataset
 from activegeo.models.checkpoint import checkpoint_dir, load_trained_localizer
@@ -42,21 +41,21 @@ from activegeo.rollout.engine import Decision, EpisodeRecord, StepContext, run_e
 from activegeo.rollout.rewards import RewardConfig, episode_rewards, returns_to_go
 from activegeo.train.common import (
     DistContext,
-    ScalarLogger,
-    check_finite,
     init_distributed,
+    is_finished,
     load_training_state,
+    optimizer_step,
     publish_checkpoint,
     save_config,
     save_training_state,
+    start_or_resume,
+    training_loop,
     warmup_cosine,
 )
 from activegeo.train.grpo_math import group_standardize, grpo_loss, zero_variance_share
 from activegeo.train.oracle import EpisodeSet, episode_set, select_episodes
 from activegeo.train.sft import (
-    average_gradients,
     best_entry,
-    check_fresh_or_resume,
     closed_loop,
     record_selection,
 )
@@ -201,13 +200,7 @@ def update(policy: ActionPolicy, ref: ActionPolicy, batch: dict, cfg: GRPOConfig
     for p in range(cfg.update_passes):
         loss, logs = grpo_loss(policy.evaluate(s, o, a, actions=act).log_prob, logp_old, logp_ref, adv,
                                cfg.clip, cfg.beta)
-        check_finite(loss, step + p, run)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        average_gradients(params, ctx)
-        torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
-        opt.step()
-        sched.step()
+        optimizer_step(loss, params, opt, sched, cfg.grad_clip, ctx, step + p, run)
         passes.append(logs | {"loss": float(loss.detach())})
     later = passes[1:] or passes
     return {"losses/loss": float(np.mean([p["loss"] for p in passes])),
@@ -237,8 +230,8 @@ def train_grpo(cfg: GRPOConfig, ctx: DistContext | None = None, progress: bool =
     """Train (or resume) one GRPO run; returns the run folder."""
     ctx = ctx or init_distributed()
     run = Path(cfg.out)
-    found = check_fresh_or_resume(run, cfg.resume)
-    if found is not None and found[1].get("done"):
+    found = start_or_resume(run, cfg.resume)
+    if is_finished(found):
         return run
     loc, tok, _ = load_trained_localizer(cfg.localizer, device=ctx.device)
     ref, _ = load_trained_policy(cfg.sft, device=ctx.device)
@@ -284,29 +277,28 @@ def train_grpo(cfg: GRPOConfig, ctx: DistContext | None = None, progress: bool =
                                                     "policy": dataclasses.asdict(policy.cfg),
                                                     "precision_resolved": precision})
     cache = FeatureCache(loc, train, ctx.device, precision=precision)
-    logger = ScalarLogger(run, enabled=ctx.is_main)
-    bar = tqdm(range(start, total), initial=start, total=total, desc="train grpo",
-               disable=not (progress and ctx.is_main), dynamic_ncols=True)
-    for it in bar:
-        rows = _iteration_rows(len(eset.specs), cfg.episodes_per_batch, cfg.seed, it, iters_per_epoch, ctx)
-        records = rollout(loc, cache, eset, rows, policy, cfg.group, cfg.seed, it, precision)
-        batch = decision_batch(records, cfg.group, rewards, angles, ctx.device)
-        scalars = update(policy, ref, batch, cfg, opt, sched, params, ctx, run, it * cfg.update_passes)
-        scalars |= {"charts/reward_mean": float(batch["traj_return"].mean()),
-                    "charts/zero_var_groups": zero_variance_share(batch["returns"], batch["group"]),
-                    "charts/avg_views": float(batch["traj_views"].mean()),
-                    "charts/lr": sched.get_last_lr()[0]}
-        scalars = {k: float(ctx.all_reduce_mean(torch.tensor(v, dtype=torch.float64))) for k, v in scalars.items()}
-        bar.set_postfix(reward=f"{scalars['charts/reward_mean']:.3f}", views=f"{scalars['charts/avg_views']:.2f}")
-        if (it + 1) % cfg.val_every == 0 or it + 1 == total:
-            metrics = closed_loop(loc, tok, val, val_eps, policy, cfg.val_prompt, val_cache, ctx, cfg.eval_batch,
-                                  precision)
-            history.append({"step": it + 1, **metrics})
-            scalars |= {"val/miou": metrics["miou"], "val/avg_views": metrics["avg_views"],
-                        "val/acc50": metrics["acc50"]}
-            _save(run, policy, opt, sched, history, sft_val, cfg, it + 1, total, ctx)
-        logger.log(it + 1, scalars)
-    logger.close()
+    with training_loop(run, ctx, start, total, "train grpo", progress) as (bar, logger):
+        for it in bar:
+            rows = _iteration_rows(len(eset.specs), cfg.episodes_per_batch, cfg.seed, it, iters_per_epoch, ctx)
+            records = rollout(loc, cache, eset, rows, policy, cfg.group, cfg.seed, it, precision)
+            batch = decision_batch(records, cfg.group, rewards, angles, ctx.device)
+            scalars = update(policy, ref, batch, cfg, opt, sched, params, ctx, run, it * cfg.update_passes)
+            scalars |= {"charts/reward_mean": float(batch["traj_return"].mean()),
+                        "charts/zero_var_groups": zero_variance_share(batch["returns"], batch["group"]),
+                        "charts/avg_views": float(batch["traj_views"].mean()),
+                        "charts/lr": sched.get_last_lr()[0]}
+            scalars = {k: float(ctx.all_reduce_mean(torch.tensor(v, dtype=torch.float64)))
+                       for k, v in scalars.items()}
+            bar.set_postfix(reward=f"{scalars['charts/reward_mean']:.3f}",
+                            views=f"{scalars['charts/avg_views']:.2f}")
+            if (it + 1) % cfg.val_every == 0 or it + 1 == total:
+                metrics = closed_loop(loc, tok, val, val_eps, policy, cfg.val_prompt, val_cache, ctx,
+                                      cfg.eval_batch, precision)
+                history.append({"step": it + 1, **metrics})
+                scalars |= {"val/miou": metrics["miou"], "val/avg_views": metrics["avg_views"],
+                            "val/acc50": metrics["acc50"]}
+                _save(run, policy, opt, sched, history, sft_val, cfg, it + 1, total, ctx)
+            logger.log(it + 1, scalars)
     return run
 
 

@@ -19,14 +19,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from activegeo.data.dataset import GeoDataset, TargetViewDataset
 from activegeo.models.augment import augment_batch
 from activegeo.models.baselines import kmeans_anchors, needs_anchors
 from activegeo.models.checkpoint import (
     checkpoint_dir,
-    latest_checkpoint,
     load_localizer,
     model_dir,
     save_localizer,
@@ -45,14 +43,15 @@ from activegeo.train.batches import (
 )
 from activegeo.train.common import (
     DistContext,
-    ScalarLogger,
-    check_finite,
     init_distributed,
+    is_finished,
     load_training_state,
+    optimizer_step,
     publish_checkpoint,
     save_config,
     save_training_state,
-    unwrap,
+    start_or_resume,
+    training_loop,
     warmup_cosine,
 )
 from activegeo.utils.errors import UserError
@@ -150,9 +149,8 @@ def schedule(preset: str, stage: str) -> dict:
     return dict(SCHEDULES[preset][stage])
 
 
-def _build_or_resume(cfg: LocalizerTrainConfig, train: GeoDataset, run: Path):
+def _build_or_resume(cfg: LocalizerTrainConfig, train: GeoDataset, found: tuple[Path, dict] | None):
     """-> (localizer, tokenizer, resumed checkpoint folder or None)."""
-    found = latest_checkpoint(run) if cfg.resume else None
     if found is not None:
         loc, tok, _ = load_localizer(found[0], reuse_init_for_mv=cfg.reuse_init)
         return loc, tok, found[0]
@@ -240,7 +238,7 @@ def _param_groups(loc, params: list[torch.nn.Parameter], lr: float, pretrained_l
     return [g for g in groups if g["params"]]
 
 
-def _single_step(cfg, loc, model, samples, tok, step, ctx, g_aug, precision):
+def _single_step(cfg, loc, samples, tok, step, ctx, g_aug, precision):
     batch = single_view_batch(samples, cfg.batch_size, cfg.seed, step, ctx.rank)
     sats, targets = batch.satellites, batch.targets
     items = batch.items
@@ -255,7 +253,7 @@ def _single_step(cfg, loc, model, samples, tok, step, ctx, g_aug, precision):
         sat_tokens = loc.encode_satellite(sats.to(dev))
         view_tokens = loc.encode_views(batch.views.to(dev))[:, None]
         mask = torch.ones(view_tokens.shape[:2], dtype=torch.bool, device=dev)
-        out = to_fp32(model(sat_tokens, view_tokens, mask, prompt)[0])
+        out = to_fp32(loc(sat_tokens, view_tokens, mask, prompt)[0])
     if not is_multiview(loc):  # a baseline trains with its own published loss
         return loc.single_view_loss(out, targets.to(dev), aux_centre=cfg.aux_centre)
     terms = single_view_loss(out, targets.to(dev), loc.sat_grid, weights={"centre": 1.0 if cfg.aux_centre else 0.0})
@@ -267,7 +265,7 @@ def _single_step(cfg, loc, model, samples, tok, step, ctx, g_aug, precision):
     return terms
 
 
-def _multiview_step(cfg, loc, model, samples, tok, cache, step, ctx, precision):
+def _multiview_step(cfg, loc, samples, tok, cache, step, ctx, precision):
     trajs, g = sample_trajectories(samples, cfg.batch_size, cfg.min_obs, cfg.max_obs, cfg.seed,
                                    step, ctx.rank)
     ds, dev = samples.ds, ctx.device
@@ -295,7 +293,7 @@ def _multiview_step(cfg, loc, model, samples, tok, cache, step, ctx, precision):
     prompt = make_prompt_batch(items, loc.config["uav_px"], tok, subsets).to(dev)
     sat = torch.stack([f.sat for f in feats]).to(dev)
     with autocast(precision, dev):
-        outs = to_fp32(model(sat, views, mask, prompt, first_and_last_only=not cfg.every_step,
+        outs = to_fp32(loc(sat, views, mask, prompt, first_and_last_only=not cfg.every_step,
                              view_attn=cfg.aux_reid > 0))
     if not cfg.every_step:  # outs = [step 1, each sample's last step]
         mask = torch.ones(len(trajs), 2, dtype=torch.bool, device=dev)
@@ -316,22 +314,19 @@ def train_localizer(cfg: LocalizerTrainConfig, ctx: DistContext | None = None, p
         raise UserError(f"--stage must be single or multiview (got {cfg.stage!r})")
     ctx = ctx or init_distributed()
     run = Path(cfg.out)
-    found = latest_checkpoint(run) if run.is_dir() else None
-    if found is not None and found[1].get("done") and cfg.resume:
+    found = start_or_resume(run, cfg.resume)
+    if is_finished(found):
         return run  # finished earlier: nothing to do
-    if found is not None and not cfg.resume:
-        raise UserError("run folder already holds a checkpoint; pass --resume or pick another --out", run)
     precision = resolve_precision(cfg.precision, ctx.device)
     seed_everything(cfg.seed + ctx.rank)
     train = GeoDataset(cfg.data, "train")
     samples = TargetViewDataset(train)
     if len(samples) == 0:
         raise UserError("no training samples (no target visible enough in any view)", cfg.data)
-    loc, tok, resumed_from = _build_or_resume(cfg, train, run)
+    loc, tok, resumed_from = _build_or_resume(cfg, train, found)
     loc = loc.to(ctx.device)
     params = _trainable(loc, cfg.stage, cfg.reuse_init)
     loc.train()
-    model = ctx.wrap(loc)
     opt = torch.optim.AdamW(_param_groups(loc, params, cfg.lr, cfg.pretrained_lr_mult), lr=cfg.lr,
                             weight_decay=cfg.weight_decay)
     sched = warmup_cosine(opt, cfg.warmup, cfg.steps)
@@ -349,33 +344,25 @@ def train_localizer(cfg: LocalizerTrainConfig, ctx: DistContext | None = None, p
         samples.samples = [s for s in samples.samples if s[0] in keep]
         cache = FeatureCache(loc, train, ctx.device, precision=precision)
     g_aug = torch.Generator().manual_seed(cfg.seed * 1000 + ctx.rank)
-    logger = ScalarLogger(run, enabled=ctx.is_main)
-    bar = tqdm(range(start, cfg.steps), initial=start, total=cfg.steps, disable=not (progress and ctx.is_main),
-               desc=f"train localizer ({cfg.stage})", dynamic_ncols=True)
     t0 = time.time()
-    for step in bar:
-        g_aug.manual_seed(cfg.seed * 1_000_003 + step * 7919 + ctx.rank)
-        if cfg.stage == "single":
-            terms = _single_step(cfg, loc, model, samples, tok, step, ctx, g_aug, precision)
-        else:
-            terms = _multiview_step(cfg, loc, model, samples, tok, cache, step, ctx, precision)
-        check_finite(terms["loss"], step, run)
-        opt.zero_grad(set_to_none=True)
-        terms["loss"].backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
-        opt.step()
-        sched.step()
-        if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps:
-            scalars = {f"losses/{k}": ctx.all_reduce_mean(v.detach()).item() for k, v in terms.items()}
-            scalars |= {"charts/lr": sched.get_last_lr()[0], "charts/grad_norm": float(grad_norm),
-                        "charts/steps_per_s": (step + 1 - start) / max(1e-9, time.time() - t0)}
-            logger.log(step + 1, scalars)
-            bar.set_postfix(loss=f"{scalars['losses/loss']:.3f}")
-        if (step + 1) % cfg.checkpoint_every == 0 or step + 1 == cfg.steps:
-            _save(run, step + 1, unwrap(model), tok, opt, sched, ctx, done=step + 1 == cfg.steps)
+    with training_loop(run, ctx, start, cfg.steps, f"train localizer ({cfg.stage})", progress) as (bar, logger):
+        for step in bar:
+            g_aug.manual_seed(cfg.seed * 1_000_003 + step * 7919 + ctx.rank)
+            if cfg.stage == "single":
+                terms = _single_step(cfg, loc, samples, tok, step, ctx, g_aug, precision)
+            else:
+                terms = _multiview_step(cfg, loc, samples, tok, cache, step, ctx, precision)
+            grad_norm = optimizer_step(terms["loss"], params, opt, sched, cfg.grad_clip, ctx, step, run)
+            if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps:
+                scalars = {f"losses/{k}": ctx.all_reduce_mean(v.detach()).item() for k, v in terms.items()}
+                scalars |= {"charts/lr": sched.get_last_lr()[0], "charts/grad_norm": float(grad_norm),
+                            "charts/steps_per_s": (step + 1 - start) / max(1e-9, time.time() - t0)}
+                logger.log(step + 1, scalars)
+                bar.set_postfix(loss=f"{scalars['losses/loss']:.3f}")
+            if (step + 1) % cfg.checkpoint_every == 0 or step + 1 == cfg.steps:
+                _save(run, step + 1, loc, tok, opt, sched, ctx, done=step + 1 == cfg.steps)
     if start >= cfg.steps and ctx.is_main:  # resumed a run whose last checkpoint was the final step
         publish_checkpoint(run, start, done=True)
-    logger.close()
     ctx.barrier()
     return run
 

@@ -25,24 +25,25 @@ from pathlib import Path
 
 import torch
 import torch.distributed as dist
-from tqdm import tqdm
 
 from activegeo.data.dataset import Episode, GeoDataset
 from activegeo.eval.run import evaluate
-from activegeo.models.checkpoint import checkpoint_dir, latest_checkpoint, load_trained_localizer
+from activegeo.models.checkpoint import checkpoint_dir, load_trained_localizer
 from activegeo.models.feature_cache import FeatureCache
 from activegeo.policy.checkpoint import BEST_DIR
 from activegeo.policy.policy import ActionPolicy, PolicyConfig, sft_loss
 from activegeo.rollout.policies import LearnedPolicy
 from activegeo.train.common import (
     DistContext,
-    ScalarLogger,
-    check_finite,
     init_distributed,
+    is_finished,
     load_training_state,
+    optimizer_step,
     publish_checkpoint,
     save_config,
     save_training_state,
+    start_or_resume,
+    training_loop,
     warmup_cosine,
 )
 from activegeo.train.oracle import (
@@ -111,21 +112,6 @@ def schedule(preset: str) -> dict:
 
 
 # --- shared with GRPO --------------------------------------------------------------------
-def average_gradients(params: list[torch.nn.Parameter], ctx: DistContext) -> None:
-    """All-reduce the mean gradient over ranks in one flat buffer (no-op single-process)."""
-    if not ctx.distributed:
-        return
-    grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in params]
-    flat = torch.cat([g.reshape(-1) for g in grads])
-    dist.all_reduce(flat)
-    flat /= ctx.world_size
-    offset = 0
-    for p in params:
-        n = p.numel()
-        p.grad = flat[offset:offset + n].view_as(p).clone()
-        offset += n
-
-
 def closed_loop(loc, tok, ds: GeoDataset, episodes: list[Episode], policy: ActionPolicy, prompt: str,
                 cache: FeatureCache, ctx: DistContext, batch_size: int = 256, precision: str = "fp32") -> dict:
     """Greedy ``policy`` through :func:`activegeo.eval.run.evaluate` on ``episodes`` ->
@@ -151,14 +137,6 @@ def closed_loop(loc, tok, ds: GeoDataset, episodes: list[Episode], policy: Actio
 def best_entry(history: list[dict]) -> dict:
     """SFT's rule: the highest val mIoU; ties (to 1e-9) go to fewer views, then the earlier."""
     return max(history, key=lambda h: (round(h["miou"], 9), -h["avg_views"], -h["step"]))
-
-
-def check_fresh_or_resume(run: Path, resume: bool) -> tuple[Path, dict] | None:
-    """The checkpoint to resume from (None = start fresh); refuse to overwrite a run."""
-    found = latest_checkpoint(run) if run.is_dir() else None
-    if found is not None and not resume:
-        raise UserError("run folder already holds a checkpoint; pass --resume or pick another --out", run)
-    return found
 
 
 def record_selection(run: Path, policy: ActionPolicy, history: list[dict], best: dict, name: str,
@@ -207,8 +185,8 @@ def train_sft(cfg: SFTConfig, ctx: DistContext | None = None, progress: bool = T
     """Train (or resume) one SFT run; returns the run folder."""
     ctx = ctx or init_distributed()
     run = Path(cfg.out)
-    found = check_fresh_or_resume(run, cfg.resume)
-    if found is not None and found[1].get("done"):
+    found = start_or_resume(run, cfg.resume)
+    if is_finished(found):
         return run  # finished earlier: nothing to do
     data = load_trajectories(cfg.oracle)
     if data.meta.get("localizer_sha256") != localizer_identity(cfg.localizer):
@@ -243,39 +221,30 @@ def train_sft(cfg: SFTConfig, ctx: DistContext | None = None, progress: bool = T
     val = GeoDataset(cfg.data, "val")
     val_eps = select_episodes(val, cfg.val_max_episodes, cfg.seed)
     cache = FeatureCache(loc, val, ctx.device, precision=precision)
-    logger = ScalarLogger(run, enabled=ctx.is_main)
-    bar = tqdm(range(start, cfg.epochs), initial=start, total=cfg.epochs, desc="train sft",
-               disable=not (progress and ctx.is_main), dynamic_ncols=True)
     policy.train()
-    for epoch in bar:
-        rows = _epoch_rows(data.num_decisions, cfg.seed, epoch, ctx)
-        sums = torch.zeros(3, dtype=torch.float64)
-        for b, lo in enumerate(range(0, len(rows), cfg.batch_size)):
-            idx = rows[lo:lo + cfg.batch_size]
-            loss, terms = sft_loss(policy, t["state"][idx], t["observed"][idx], t["available"][idx], t["action"][idx],
-                                   continue_weight)
-            check_finite(loss, epoch * steps_per_epoch + b, run)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            average_gradients(params, ctx)
-            torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
-            opt.step()
-            sched.step()
-            sums += torch.tensor([float(loss.detach()), terms["bce"], terms["ce"]], dtype=torch.float64)
-        sums = ctx.all_reduce_mean(sums / steps_per_epoch)
-        metrics = closed_loop(loc, tok, val, val_eps, policy, cfg.val_prompt, cache, ctx, cfg.eval_batch,
-                              precision)
-        history.append({"step": epoch + 1, **metrics})
-        logger.log(epoch + 1, {"losses/loss": sums[0], "losses/stop_bce": sums[1], "losses/view_ce": sums[2],
-                               "val/miou": metrics["miou"], "val/avg_views": metrics["avg_views"],
-                               "val/acc50": metrics["acc50"], "charts/lr": sched.get_last_lr()[0]})
-        bar.set_postfix(loss=f"{float(sums[0]):.3f}", val_miou=f"{metrics['miou']:.3f}")
-        if ctx.is_main:
-            record_selection(run, policy, history, best_entry(history), "sft", cfg.val_prompt)
-            folder = checkpoint_dir(run, epoch + 1)
-            policy.save(folder, extra={"epoch": epoch + 1, "val": metrics})
-            save_training_state(folder, epoch + 1, opt, sched, extra={"history": history})
-            publish_checkpoint(run, epoch + 1, done=epoch + 1 == cfg.epochs)
-        ctx.barrier()
-    logger.close()
+    with training_loop(run, ctx, start, cfg.epochs, "train sft", progress) as (bar, logger):
+        for epoch in bar:
+            rows = _epoch_rows(data.num_decisions, cfg.seed, epoch, ctx)
+            sums = torch.zeros(3, dtype=torch.float64)
+            for b, lo in enumerate(range(0, len(rows), cfg.batch_size)):
+                idx = rows[lo:lo + cfg.batch_size]
+                loss, terms = sft_loss(policy, t["state"][idx], t["observed"][idx], t["available"][idx],
+                                       t["action"][idx], continue_weight)
+                optimizer_step(loss, params, opt, sched, cfg.grad_clip, ctx, epoch * steps_per_epoch + b, run)
+                sums += torch.tensor([float(loss.detach()), terms["bce"], terms["ce"]], dtype=torch.float64)
+            sums = ctx.all_reduce_mean(sums / steps_per_epoch)
+            metrics = closed_loop(loc, tok, val, val_eps, policy, cfg.val_prompt, cache, ctx, cfg.eval_batch,
+                                  precision)
+            history.append({"step": epoch + 1, **metrics})
+            logger.log(epoch + 1, {"losses/loss": sums[0], "losses/stop_bce": sums[1], "losses/view_ce": sums[2],
+                                   "val/miou": metrics["miou"], "val/avg_views": metrics["avg_views"],
+                                   "val/acc50": metrics["acc50"], "charts/lr": sched.get_last_lr()[0]})
+            bar.set_postfix(loss=f"{float(sums[0]):.3f}", val_miou=f"{metrics['miou']:.3f}")
+            if ctx.is_main:
+                record_selection(run, policy, history, best_entry(history), "sft", cfg.val_prompt)
+                folder = checkpoint_dir(run, epoch + 1)
+                policy.save(folder, extra={"epoch": epoch + 1, "val": metrics})
+                save_training_state(folder, epoch + 1, opt, sched, extra={"history": history})
+                publish_checkpoint(run, epoch + 1, done=epoch + 1 == cfg.epochs)
+            ctx.barrier()
     return run
