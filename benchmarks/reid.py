@@ -26,12 +26,12 @@ import numpy as np
 import torch
 
 from activegeo.data.dataset import GeoDataset
+from activegeo.data.samples import prompt_item
 from activegeo.eval.reid import nearest_neighbour_cells, probe_pairs, score
 from activegeo.models.checkpoint import load_trained_localizer
 from activegeo.models.feature_cache import images_to_tensor
 from activegeo.models.prompt_encoder import make_prompt_batch
 from activegeo.models.reid import DualEncoder
-from activegeo.train.batches import prompt_item
 from activegeo.train.encoder import load_trained_encoder
 
 

@@ -16,6 +16,7 @@ is the base training step's utilization at the project's default precision (``au
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import statistics
 import time
 from pathlib import Path
@@ -23,7 +24,8 @@ from pathlib import Path
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from activegeo.data.dataset import GeoDataset, TargetViewDataset
+from activegeo.data.dataset import GeoDataset
+from activegeo.data.samples import TargetViewDataset
 from activegeo.eval.run import episode_specs, prompt_batch, subsample
 from activegeo.models.feature_cache import FeatureCache
 from activegeo.models.tokenizer import WordTokenizer
@@ -34,7 +36,7 @@ from activegeo.rollout.policies import FixedKPolicy
 from activegeo.train import localizer as trainer
 from activegeo.train.common import DistContext
 from activegeo.train.grpo import GroupSampler
-from activegeo.train.localizer import LocalizerTrainConfig, schedule
+from activegeo.train.localizer import preset
 from activegeo.utils.precision import autocast, resolve_precision
 from activegeo.utils.seeding import derive_seed
 
@@ -79,7 +81,7 @@ class Stages:
         self.ctx = DistContext()
         self.train = GeoDataset(data, "train")
         self.samples = TargetViewDataset(self.train)
-        self.cfg = LocalizerTrainConfig(data=data, out="unused", **merge_reid(schedule("demo", "single"), "single"))
+        self.cfg = dataclasses.replace(merge_reid(preset("demo", "single"), "single"), data=data, out="unused")
         tok = WordTokenizer.build(t.text for t in self.train.targets if t.text)
         settings = {**self.cfg.model, **trainer._image_sizes(self.train), "vocab_size": tok.vocab_size}
         if encoder:  # its shape; without one the encoder keeps its random weights of the default shape
@@ -87,8 +89,8 @@ class Stages:
         torch.manual_seed(0)
         self.loc = trainer.build_model(**settings)
         self.tok = tok
-        self.mv_cfg = LocalizerTrainConfig(data=data, out="unused", stage="multiview",
-                                           **merge_reid(schedule("demo", "multiview"), "multiview"))
+        self.mv_cfg = dataclasses.replace(merge_reid(preset("demo", "multiview"), "multiview"), data=data,
+                                          out="unused")
         self.scenes = self.train.scenes[:40]
         self.cache = FeatureCache(self.loc, self.train, "cpu")
         self.cache.get_many(self.scenes)
@@ -115,7 +117,7 @@ class Stages:
         g = torch.Generator()
 
         def step(i):
-            terms = trainer._single_step(self.cfg, self.loc, self.loc, self.samples, self.tok, i + 100, self.ctx,
+            terms = trainer._single_step(self.cfg, self.loc, self.samples, self.tok, i + 100, self.ctx,
                                          g, precision)
             self._opt_step(params, terms["loss"], opt)
         return step
@@ -126,7 +128,7 @@ class Stages:
         opt = torch.optim.AdamW(params, lr=1e-5)
 
         def step(i):
-            terms = trainer._multiview_step(self.mv_cfg, self.loc, self.loc, self.mv_samples, self.tok, self.cache,
+            terms = trainer._multiview_step(self.mv_cfg, self.loc, self.mv_samples, self.tok, self.cache,
                                             i + 100, self.ctx, precision)
             self._opt_step(params, terms["loss"], opt)
         return step

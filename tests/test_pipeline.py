@@ -65,7 +65,8 @@ def test_reproduce_table_1a_trains_and_evaluates_the_four_baselines(demo_dir):
     assert all(r["avg_views"] == 1.0 for r in rows[:10])  # baselines and MoPT are passive
     for arch in ("detgeo", "ocgnet", "recot", "trogeo"):
         cfg = json.loads((demo_dir / "runs" / f"baseline-{arch}" / "train_config.json").read_text())
-        assert cfg["model_resolved"]["architecture"] == arch and cfg["steps"] == 20
+        facts = json.loads((demo_dir / "runs" / f"baseline-{arch}" / "run.json").read_text())
+        assert facts["model_resolved"]["architecture"] == arch and cfg["steps"] == 20
 
 
 def test_reproduce_aux_table_trains_a_base_without_the_auxiliary(demo_dir):

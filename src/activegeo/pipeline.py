@@ -7,19 +7,29 @@ A run folder of the demo (and of ``reproduce``) looks like::
     OUT/eval/<name>/                metrics.json + episodes.jsonl + eval_config.json
     OUT/report/index.html           the report (``activegeo report OUT``)
 
-Every step is skipped when its result is already there, so a rerun continues where an
-interrupted one stopped (trainers resume from their latest checkpoint).
+Every step is skipped when its result is already there *and was made with the same
+settings*: each run and evaluation folder holds ``run.json``, the key of its resolved
+settings with every input (dataset, upstream run) replaced by a hash of its content.  A
+folder whose key differs (or that predates keys) is moved to ``OUT/stale/`` with one line
+naming the first differing setting, and made again.  A rerun continues where an interrupted
+one stopped (trainers resume from their latest checkpoint).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import shutil
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from activegeo.utils.io import read_json
+from activegeo.utils.config import describe_difference, settings_key
+from activegeo.utils.errors import UserError
+from activegeo.utils.io import atomic_write_json, read_json
 from activegeo.utils.precision import resolve_precision
+
+RUN_FILE = "run.json"  # the key of a run or evaluation folder (train.common writes it for runs)
 
 
 @dataclass
@@ -44,6 +54,12 @@ class StageLog:
         self.echo(line)
         return result
 
+    def note(self, text: str) -> None:
+        """One more line (with the clock) for the screen and the summary."""
+        line = f"[{self._clock()}] {text}"
+        self.lines.append(line)
+        self.echo(line)
+
     def _clock(self) -> str:
         s = int(time.time() - self.start)
         return f"{s // 60:02d}:{s % 60:02d}"
@@ -53,10 +69,10 @@ class StageLog:
 REID_SETTINGS = {"single": {"model": {"image_backbone": "dual"}}, "multiview": {"aux_reid": 1.0}}
 
 
-def merge_reid(settings: dict, stage: str) -> dict:
-    """``settings`` of ``stage`` with :data:`REID_SETTINGS` merged in."""
+def merge_reid(cfg, stage: str):
+    """Localizer settings ``cfg`` of ``stage`` with :data:`REID_SETTINGS` merged in."""
     extra = REID_SETTINGS.get(stage, {})
-    return {**settings, **extra, "model": {**settings.get("model", {}), **extra.get("model", {})}}
+    return dataclasses.replace(cfg, **{**extra, "model": {**cfg.model, **extra.get("model", {})}})
 
 
 def run_done(run: Path) -> bool:
@@ -97,81 +113,105 @@ class Workspace:
     def eval_path(self, name: str) -> Path:
         return self.out / "eval" / name
 
+    # --- keys --------------------------------------------------------------------------
+    def _matches(self, what: str, folder: Path, key: dict) -> bool:
+        """Whether ``folder`` was made with exactly ``key``.  A folder made with other settings
+        (or before folders were keyed) is moved to ``OUT/stale/`` first, with one line why."""
+        if not folder.is_dir() or not any(folder.iterdir()):
+            return False
+        stored = read_json(folder / RUN_FILE) if (folder / RUN_FILE).is_file() else None
+        if stored is not None and stored.get("key") == key["key"]:
+            return True
+        tag = stored["key"][:12] if stored is not None else "unkeyed"
+        dest = self.out / "stale" / folder.parent.name / f"{folder.name}-{tag}"
+        shutil.rmtree(dest, ignore_errors=True)
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        folder.rename(dest)
+        why = describe_difference(stored.get("settings") if stored else None, key["settings"])
+        self.log.note(f"{what}: settings changed ({why}); the old folder is now {dest}")
+        return False
+
+    def _train(self, what: str, cfg, train: Callable) -> Path:
+        from activegeo.train.common import run_key
+
+        run = Path(cfg.out)
+        done = self._matches(what, run, run_key(cfg)) and run_done(run)
+        self.log.run(what, done, lambda: train(cfg, progress=self.progress))
+        return run
+
     # --- steps -------------------------------------------------------------------------
     def build_data(self) -> Path:
         from activegeo.data.build import build_dataset
 
-        self.log.run(f"data ({self.preset})", (self.data / "manifest.json").is_file(),
+        manifest = self.data / "manifest.json"
+        if manifest.is_file():
+            made = read_json(manifest).get("generator", {})
+            if (made.get("preset"), made.get("seed")) != (self.preset, self.seed):
+                raise UserError(f"holds the dataset of --preset {made.get('preset')} --seed {made.get('seed')}, "
+                                f"not of --preset {self.preset} --seed {self.seed}; pick another --out", self.data)
+        self.log.run(f"data ({self.preset})", manifest.is_file(),
                      lambda: build_dataset(self.preset, self.data, workers=self.workers, seed=self.seed,
                                            progress=self.progress))
         return self.data
 
     def encoder(self, name: str = "encoder", **overrides) -> Path:
         """Train (or reuse) the view-robust encoder run ``name`` (ours, SPEC §5)."""
-        from activegeo.train.encoder import EncoderTrainConfig, schedule, train_encoder
+        from activegeo.train.encoder import preset, train_encoder
 
-        run = self.run_path(name)
-        cfg = EncoderTrainConfig(data=str(self.data), out=str(run), seed=self.seed, resume=True,
-                                 **(schedule(self.preset) | overrides))
-        self.log.run(f"encoder {name}", run_done(run), lambda: train_encoder(cfg, progress=self.progress))
-        return run
+        cfg = dataclasses.replace(preset(self.preset), data=str(self.data), out=str(self.run_path(name)),
+                                  seed=self.seed, resume=True, **overrides)
+        return self._train(f"encoder {name}", cfg, train_encoder)
 
-    def localizer(self, name: str, stage: str, init: str | None = None, schedule_key: str | None = None,
+    def localizer(self, name: str, stage: str, init: str | None = None, preset_key: str | None = None,
                   **overrides) -> Path:
-        """Train (or reuse) a localizer run; its schedule is the preset's ``schedule_key``
-        (default: ``stage``) under ``overrides``."""
+        """Train (or reuse) a localizer run: the preset's ``preset_key`` (default: ``stage``)
+        settings under ``overrides`` (``model`` settings merge into the preset's)."""
         from activegeo.models.registry import merge_settings
-        from activegeo.train.localizer import LocalizerTrainConfig, schedule, train_localizer
+        from activegeo.train.localizer import preset, train_localizer
 
-        run = self.run_path(name)
-        preset_settings = schedule(self.preset, schedule_key or stage)
-        if self.reid and (schedule_key or stage) != "baseline":
-            preset_settings = merge_reid(preset_settings, stage)
-        settings = preset_settings | overrides
-        settings["model"] = merge_settings(preset_settings.get("model", {}), overrides.get("model", {}))
-        if settings["model"].get("image_backbone") == "dual" and not settings["model"].get("reid_encoder"):
-            settings["model"]["reid_encoder"] = str(self.encoder())
-        cfg = LocalizerTrainConfig(data=str(self.data), out=str(run), stage=stage,
-                                   init=str(self.run_path(init)) if init else None, seed=self.seed,
-                                   resume=True, **settings)
-        self.log.run(f"localizer {name} ({stage})", run_done(run),
-                     lambda: train_localizer(cfg, progress=self.progress))
-        return run
+        base = preset(self.preset, preset_key or stage)
+        if self.reid and (preset_key or stage) != "baseline":
+            base = merge_reid(base, stage)
+        model = merge_settings(base.model, overrides.pop("model", {}))
+        if model.get("image_backbone") == "dual" and not model.get("reid_encoder"):
+            model["reid_encoder"] = str(self.encoder())
+        cfg = dataclasses.replace(base, data=str(self.data), out=str(self.run_path(name)), stage=stage,
+                                  init=str(self.run_path(init)) if init else None, seed=self.seed,
+                                  resume=True, model=model, **overrides)
+        return self._train(f"localizer {name} ({stage})", cfg, train_localizer)
 
     def baseline(self, architecture: str) -> Path:
         """Train (or reuse) the passive baseline ``architecture`` as run ``baseline-<architecture>``."""
-        return self.localizer(f"baseline-{architecture}", "single", schedule_key="baseline",
+        return self.localizer(f"baseline-{architecture}", "single", preset_key="baseline",
                               model={"architecture": architecture})
 
     def oracle(self, name: str, localizer: str, **overrides) -> Path:
-        from activegeo.train.oracle import META_FILE, OracleConfig, run_oracle, schedule
+        from activegeo.train.common import run_key
+        from activegeo.train.oracle import META_FILE, preset, run_oracle
 
-        run = self.run_path(name)
-        cfg = OracleConfig(localizer=str(self.run_path(localizer)), data=str(self.data), out=str(run),
-                           seed=self.seed, **(schedule(self.preset) | overrides))
-        self.log.run(f"oracle {name}", (run / META_FILE).is_file(),
-                     lambda: run_oracle(cfg, progress=self.progress))
+        cfg = dataclasses.replace(preset(self.preset), localizer=str(self.run_path(localizer)),
+                                  data=str(self.data), out=str(self.run_path(name)), seed=self.seed,
+                                  **overrides)
+        run = Path(cfg.out)
+        done = self._matches(f"oracle {name}", run, run_key(cfg)) and (run / META_FILE).is_file()
+        self.log.run(f"oracle {name}", done, lambda: run_oracle(cfg, progress=self.progress))
         return run
 
     def sft(self, name: str, oracle: str, localizer: str, **overrides) -> Path:
-        from activegeo.train.sft import SFTConfig, schedule, train_sft
+        from activegeo.train.sft import preset, train_sft
 
-        run = self.run_path(name)
-        cfg = SFTConfig(oracle=str(self.run_path(oracle)), localizer=str(self.run_path(localizer)),
-                        data=str(self.data), out=str(run), seed=self.seed, resume=True,
-                        **(schedule(self.preset) | overrides))
-        self.log.run(f"sft {name}", run_done(run), lambda: train_sft(cfg, progress=self.progress))
-        return run
+        cfg = dataclasses.replace(preset(self.preset), oracle=str(self.run_path(oracle)),
+                                  localizer=str(self.run_path(localizer)), data=str(self.data),
+                                  out=str(self.run_path(name)), seed=self.seed, resume=True, **overrides)
+        return self._train(f"sft {name}", cfg, train_sft)
 
     def grpo(self, name: str, sft: str, localizer: str, **overrides) -> Path:
-        from activegeo.train.grpo import GRPOConfig, schedule, train_grpo
+        from activegeo.train.grpo import preset, train_grpo
 
-        run = self.run_path(name)
-        cfg = GRPOConfig(sft=str(self.run_path(sft)), localizer=str(self.run_path(localizer)),
-                         data=str(self.data), out=str(run), seed=self.seed, resume=True,
-                         **(schedule(self.preset) | overrides))
-        self.log.run(f"grpo {name}", run_done(run), lambda: train_grpo(cfg, progress=self.progress))
-        return run
+        cfg = dataclasses.replace(preset(self.preset), sft=str(self.run_path(sft)),
+                                  localizer=str(self.run_path(localizer)), data=str(self.data),
+                                  out=str(self.run_path(name)), seed=self.seed, resume=True, **overrides)
+        return self._train(f"grpo {name}", cfg, train_grpo)
 
     def evaluate(self, name: str, localizer: str, policy: str, split: str, prompt: str,
                  k: str | int = 2, label: str | None = None, extra: dict | None = None,
@@ -185,9 +225,18 @@ class Workspace:
         from activegeo.eval.run import evaluate, write_results
         from activegeo.models.checkpoint import load_trained_localizer
         from activegeo.models.feature_cache import FeatureCache
+        from activegeo.train.common import input_identity
 
         out = self.eval_path(name)
-        if (out / "metrics.json").is_file():
+        limit = max_episodes or EVAL_EPISODES.get(self.preset, {}).get(split)
+        # what the numbers depend on (the label and extra columns are presentation)
+        key = settings_key({"split": split, "prompt": prompt, "seed": self.seed, "max_episodes": limit,
+                            "data": input_identity(self.data),
+                            "localizer": input_identity(self.run_path(localizer)),
+                            "policy": policy if policy in BUILTIN else input_identity(self.run_path(policy)),
+                            "k": str(k) if policy == "fixed-k" else None,
+                            "precision": resolve_precision("auto", "cpu")})  # evaluations load on the CPU
+        if self._matches(f"eval {name}", out, key) and (out / "metrics.json").is_file():
             self.log.run(f"eval {name}", True, lambda: None)
             return {**read_json(out / "metrics.json"), "name": name}
 
@@ -207,7 +256,6 @@ class Workspace:
             pol = policy if policy in BUILTIN else str(self.run_path(policy))
             engine_policy, desc = make_policy(pol, loc, tok, self.data, k, self.seed, prompt)
             t0 = time.time()
-            limit = max_episodes or EVAL_EPISODES.get(self.preset, {}).get(split)
             metrics, records = evaluate(loc, tok, ds, engine_policy, prompt, cache=self._caches[key],
                                         max_episodes=limit, precision=precision)
             config = {"split": split, "prompt": prompt, "localizer": str(self.run_path(localizer)),
@@ -216,6 +264,7 @@ class Workspace:
             metrics = {"split": split, "prompt": prompt, **desc, "label": label or name, **(extra or {}),
                        **metrics, "seconds": round(time.time() - t0, 2)}
             write_results(out, metrics, records, config)
+            atomic_write_json(out / RUN_FILE, key)
             return {**metrics, "name": name}
 
         return self.log.run(f"eval {name}", False, go)

@@ -9,62 +9,38 @@ shapes (which row wins, by how much, at how many views), not values.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable
+from importlib import resources
 from pathlib import Path
 
 from activegeo.pipeline import DEMO_LAMBDA, Workspace
-from activegeo.train.localizer import schedule
+from activegeo.train.localizer import preset
 from activegeo.utils.errors import UserError
 from activegeo.utils.io import atomic_write_json, atomic_write_text, read_json
 
 FIXED_KS = (1, 2, 3, 4, "random")
+PAPER_FILE = "paper_numbers.json"
+
+
+def _key(text: str):
+    """A table key of :data:`PAPER_FILE`: the JSON value it spells (a tuple for a list), else the text."""
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError:
+        return text
+    return tuple(value) if isinstance(value, list) else value
+
+
+def load_paper_numbers() -> dict:
+    """The paper's numbers per table (package data, SPEC §11), keyed as the tables look them up."""
+    raw = json.loads(resources.files("activegeo").joinpath(PAPER_FILE).read_text(encoding="utf-8"))
+    return {table: {_key(k): v for k, v in cells.items()} for table, cells in raw["tables"].items()}
+
 BASELINE_LABELS = {"detgeo": "DetGeo-style", "ocgnet": "OCGNet-style", "recot": "ReCOT-style (6 steps)",
                    "trogeo": "TROGeo-style"}
 
-# mIoU / Acc@.25 / Acc@.50 / views, from SPEC §11 (None where the paper gives none)
-PAPER = {
-    # Table 1(a), point prompt: (MoP-UAV test, ActiveGeo-858 zero-shot)
-    "1a": {"DetGeo-style": ((0.327, 0.483, 0.321, 1.0), (0.287, 0.487, 0.270, 1.0)),
-           "OCGNet-style": ((0.335, 0.497, 0.337, 1.0), (0.255, 0.432, 0.210, 1.0)),
-           "ReCOT-style (6 steps)": ((0.318, 0.583, 0.280, 1.0), (0.367, 0.631, 0.346, 1.0)),
-           "TROGeo-style": ((0.314, 0.586, 0.265, 1.0), (0.293, 0.536, 0.213, 1.0)),
-           "MoPT": ((0.368, 0.598, 0.405, 1.0), (0.381, 0.640, 0.379, 1.0)),
-           "ActiveMoPT": ((0.384, 0.611, 0.420, 1.291), (0.391, 0.643, 0.409, 1.195))},
-    "1b": {("B", "test", "MoPT"): (0.373, 0.617, 0.407, 1.0), ("B", "test", "ActiveMoPT"): (0.389, 0.630, 0.432, 1.384),
-           ("B", "zeroshot", "MoPT"): (0.386, 0.657, 0.405, 1.0), ("B", "zeroshot", "ActiveMoPT"): (0.414, 0.689, 0.451, 1.429),
-           ("P+B", "test", "MoPT"): (0.375, 0.619, 0.405, 1.0), ("P+B", "test", "ActiveMoPT"): (0.395, 0.639, 0.434, 1.403),
-           ("P+B", "zeroshot", "MoPT"): (0.394, 0.672, 0.421, 1.0),
-           ("P+B", "zeroshot", "ActiveMoPT"): (0.422, 0.696, 0.476, 1.371),
-           ("P", "test", "MoPT"): (0.368, 0.598, 0.405, 1.0), ("P", "test", "ActiveMoPT"): (0.384, 0.611, 0.420, 1.291),
-           ("P", "zeroshot", "MoPT"): (0.381, 0.640, 0.379, 1.0),
-           ("P", "zeroshot", "ActiveMoPT"): (0.391, 0.643, 0.409, 1.195)},
-    "1c": {("L", "MoPT"): (0.365, 0.611, 0.405, 1.0), ("L", "ActiveMoPT"): (0.365, 0.600, 0.407, 1.478),
-           ("P+L", "MoPT"): (0.378, 0.620, 0.430, 1.0), ("P+L", "ActiveMoPT"): (0.390, 0.626, 0.448, 1.417),
-           ("B+L", "MoPT"): (0.385, 0.628, 0.439, 1.0), ("B+L", "ActiveMoPT"): (0.407, 0.649, 0.472, 1.452),
-           ("P+B+L", "MoPT"): (0.390, 0.639, 0.436, 1.0), ("P+B+L", "ActiveMoPT"): (0.414, 0.659, 0.478, 1.450)},
-    # mIoU (Acc@.50) at 1 / 2 / 3 / 4 / Random views
-    "2a": {"reuse Attn_init + PI": [(0.392, 0.444), (0.155, 0.051), None, None, None],
-           "Attn_init + Attn_mv": [(0.388, 0.437), (0.395, 0.448), (0.395, 0.449), (0.396, 0.448), (0.393, 0.446)],
-           "Attn_init + Attn_mv + PI": [(0.389, 0.440), (0.398, 0.455), (0.399, 0.461), (0.400, 0.459),
-                                        (0.396, 0.454)]},
-    "2b": {"passive": (0.390, 0.639, 0.436, 1.0), "SFT": (0.411, 0.657, 0.474, 1.886),
-           "SFT+GRPO": (0.414, 0.659, 0.478, 1.450)},
-    "3a": {0.3: [(0.389, 0.439), (0.393, 0.444), (0.388, 0.438), (0.386, 0.434), (0.389, 0.438)],
-           0.5: [(0.389, 0.440), (0.398, 0.455), (0.399, 0.461), (0.400, 0.459), (0.396, 0.454)],
-           0.7: [(0.387, 0.436), (0.392, 0.446), (0.394, 0.450), (0.396, 0.452), (0.391, 0.444)]},
-    "3b": {0.0: (0.417, None, 0.479, 1.933), 0.01: (0.414, None, 0.478, 1.450), 0.1: (0.405, None, 0.463, 1.000)},
-    "pi-weights": {(3, 1, 0.5): (0.398, 0.457), (0, 1, 0.5): (0.396, 0.454), (1, 1, 0.5): (0.390, 0.444),
-                   (5, 1, 0.5): (0.387, 0.439), (3, 0, 0.5): (0.382, 0.435), (3, 0.5, 0.5): (0.387, 0.442),
-                   (3, 2, 0.5): (0.396, 0.453), (3, 1, 0): (0.389, 0.445), (3, 1, 0.25): (0.389, 0.441),
-                   (3, 1, 1): (0.394, 0.443)},
-    "supervision": {"first + final": [0.389, 0.398, 0.399, 0.400, 0.396],
-                    "every step": [0.388, 0.390, 0.390, 0.388, 0.389]},
-    "oracle-threshold": {0.015: 49.32, 0.03: 37.01},
-    "view-distribution": {2: [(54, 30.44), (45, 9.67), (46, 7.35), (50, 5.67), (53, 4.95)],
-                          3: [(45, 22.03), (37, 15.25), (53, 15.25)]},
-    "history": {"with history": (0.414, 0.659, 0.478, 1.450), "without history": (0.411, 0.657, 0.470, 1.304)},
-    "delta-rho": {"with Δρ": (0.414, 0.659, 0.478, 1.450), "without Δρ": (0.411, 0.654, 0.473, 1.235)},
-}
+PAPER = load_paper_numbers()
 
 
 def _fmt(v, digits=3):
@@ -138,7 +114,7 @@ class Tables:
             paper_t, paper_z = PAPER["1a"][label]
             lines.append(f"| {label} | {_m(t)} | {_p(paper_t)} | {_m(z)} | {_p(paper_z)} |")
             rows += [t, z]
-        steps = {k: schedule(ws.preset, k)["steps"] for k in ("baseline", "single")}
+        steps = {k: preset(ws.preset, k).steps for k in ("baseline", "single")}
         note = (f"mIoU / Acc@.25 / Acc@.50 (Avg. views), point prompt. The baselines are trained for "
                 f"{steps['baseline']} steps, MoPT's base for {steps['single']} (same batch, same small CNN "
                 f"encoder): the `{ws.preset}` schedules on 2 CPU cores.")

@@ -18,7 +18,8 @@ from fake_dataset import (
     write_manifest,
 )
 
-from activegeo.data.dataset import GeoDataset, TargetViewDataset
+from activegeo.data.dataset import GeoDataset
+from activegeo.data.samples import TargetViewDataset
 from activegeo.utils.errors import UserError
 
 
@@ -253,14 +254,16 @@ def test_target_view_dataset_samples_and_batches(tmp_path):
     assert ("s00000", 0, 3) not in tv.samples and ("s00001", 0, 3) in tv.samples
     assert all(v % 2 == 1 for _, _, v in tv.samples)
     assert len(TargetViewDataset(ds, min_visibility=0.9)) == 0
-    batch = next(iter(torch.utils.data.DataLoader(tv, batch_size=4)))
-    assert batch["view"].shape == (4, 3, UAV_PX, UAV_PX) and batch["view"].dtype == torch.float32
-    assert batch["satellite"].shape == (4, 3, SAT_PX, SAT_PX)
+    items = [tv[i] for i in range(4)]
+    assert items[0]["view"].shape == (3, UAV_PX, UAV_PX) and items[0]["view"].dtype == torch.float32
+    assert items[0]["satellite"].shape == (3, SAT_PX, SAT_PX)
     expected = torch.from_numpy(ds.load_view("s00000", 5)).permute(2, 0, 1).float() / 255
-    torch.testing.assert_close(batch["view"][1], expected)
-    assert batch["sat_box"][0].tolist() == target_line("s00000", 0)["sat_box"]
-    assert batch["view_box"].shape == (4, 4) and batch["point"].tolist()[0] == [8.0, 8.0]
-    assert batch["scene"] == ["s00000"] * 4 and batch["view_id"].tolist() == [1, 5, 7, 9]
+    torch.testing.assert_close(items[1]["view"], expected)
+    x0, y0, x1, y1 = target_line("s00000", 0)["sat_box"]
+    torch.testing.assert_close(items[0]["target"], torch.tensor(
+        [(x0 + x1) / 2 / SAT_PX, (y0 + y1) / 2 / SAT_PX, (x1 - x0) / SAT_PX, (y1 - y0) / SAT_PX]))
+    assert list(items[0]["prompt"]["point"]) == [8.0, 8.0] and len(items[0]["prompt"]["box"]) == 4
+    assert [it["scene"] for it in items] == ["s00000"] * 4 and [it["view_id"] for it in items] == [1, 5, 7, 9]
 
 
 def test_target_view_dataset_image_cache_keeps_to_its_budget(tmp_path):

@@ -9,6 +9,7 @@ incomplete sits under a dot-prefixed ``.*.tmp`` name.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -42,21 +43,21 @@ def rel_localizer(tiny_dataset, tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def rel_oracle(tiny_dataset, rel_localizer, tmp_path_factory) -> Path:
-    from activegeo.train.oracle import OracleConfig, run_oracle, schedule
+    from activegeo.train.oracle import preset, run_oracle
 
     out = tmp_path_factory.mktemp("rel") / "oracle"
-    run_oracle(OracleConfig(localizer=str(rel_localizer), data=str(tiny_dataset), out=str(out),
-                            **schedule("tiny")), progress=False)
+    run_oracle(dataclasses.replace(preset("tiny"), localizer=str(rel_localizer), data=str(tiny_dataset), out=str(out)),
+               progress=False)
     return out
 
 
 @pytest.fixture(scope="session")
 def rel_sft(tiny_dataset, rel_localizer, rel_oracle, tmp_path_factory) -> Path:
-    from activegeo.train.sft import SFTConfig, schedule, train_sft
+    from activegeo.train.sft import preset, train_sft
 
     out = tmp_path_factory.mktemp("rel") / "sft"
-    return train_sft(SFTConfig(oracle=str(rel_oracle), localizer=str(rel_localizer), data=str(tiny_dataset),
-                               out=str(out), **{**schedule("tiny"), "epochs": 1}), progress=False)
+    return train_sft(dataclasses.replace(preset("tiny"), oracle=str(rel_oracle), localizer=str(rel_localizer), data=str(tiny_dataset),
+                                  out=str(out), epochs=1), progress=False)
 
 
 @pytest.fixture(scope="session")

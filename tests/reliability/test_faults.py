@@ -11,6 +11,7 @@ child is its own process group (the data build's pool workers die with it).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import os
 import selectors
@@ -204,8 +205,8 @@ def test_inf_sft_loss_stops_and_keeps_the_last_good_checkpoint(tiny_dataset, rel
     per_epoch = -(-json.loads((rel_oracle / "trajectories.json").read_text())["decisions"] // 32)
     monkeypatch.setattr(sft_mod, "sft_loss", _poison_after(sft_mod.sft_loss, per_epoch, value))
     run = tmp_path / "sft"
-    cfg = sft_mod.SFTConfig(oracle=str(rel_oracle), localizer=str(rel_localizer), data=str(tiny_dataset),
-                            out=str(run), **sft_mod.schedule("tiny"))
+    cfg = dataclasses.replace(sft_mod.preset("tiny"), oracle=str(rel_oracle), localizer=str(rel_localizer), data=str(tiny_dataset),
+                            out=str(run))
     with pytest.raises(UserError, match=rf"sft: loss became {value} at step {per_epoch}; training stopped"):
         sft_mod.train_sft(cfg, progress=False)
     assert latest_checkpoint(run)[1] == {"step": 1, "dir": "ckpt-0000001", "done": False}
@@ -219,8 +220,7 @@ def test_nan_grpo_loss_stops_and_keeps_the_last_good_checkpoint(tiny_dataset, re
 
     monkeypatch.setattr(grpo_mod, "grpo_loss", _poison_after(grpo_mod.grpo_loss, 4, value))  # 4 passes = iteration 0
     run = tmp_path / "grpo"
-    cfg = grpo_mod.GRPOConfig(sft=str(rel_sft), localizer=str(rel_localizer), data=str(tiny_dataset), out=str(run),
-                              **{**grpo_mod.schedule("tiny"), "max_episodes": 6, "val_every": 1,
+    cfg = dataclasses.replace(grpo_mod.preset("tiny"), sft=str(rel_sft), localizer=str(rel_localizer), data=str(tiny_dataset), out=str(run), **{"max_episodes": 6, "val_every": 1,
                                  "val_max_episodes": 4, "update_passes": 4})
     with pytest.raises(UserError, match=rf"grpo: loss became {value} at step 4; training stopped"):
         grpo_mod.train_grpo(cfg, progress=False)
@@ -249,8 +249,8 @@ def test_crash_while_replacing_best_leaves_a_loadable_best(tiny_dataset, rel_loc
     monkeypatch.setattr(checkpoint, "atomic_write_json", die_on_second_best_config)
     monkeypatch.setattr(sft_mod, "best_entry", lambda history: history[-1])  # every epoch replaces best/
     run = tmp_path / "sft"
-    cfg = sft_mod.SFTConfig(oracle=str(rel_oracle), localizer=str(rel_localizer), data=str(tiny_dataset),
-                            out=str(run), **sft_mod.schedule("tiny"))
+    cfg = dataclasses.replace(sft_mod.preset("tiny"), oracle=str(rel_oracle), localizer=str(rel_localizer), data=str(tiny_dataset),
+                            out=str(run))
     with pytest.raises(KeyboardInterrupt):
         sft_mod.train_sft(cfg, progress=False)
     ActionPolicy.load(run / "best")  # the epoch-1 policy, whole

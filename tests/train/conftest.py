@@ -3,6 +3,7 @@ policy trainers' tests: training one would cost more than the tests themselves."
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import pytest
@@ -36,20 +37,20 @@ def tiny_localizer(tiny_dataset, tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def oracle_run(tiny_dataset, tiny_localizer, tmp_path_factory) -> Path:
     """Oracle trajectories of the tiny train split (3 chunks of 32 episodes)."""
-    from activegeo.train.oracle import OracleConfig, run_oracle, schedule
+    from activegeo.train.oracle import preset, run_oracle
 
     out = tmp_path_factory.mktemp("oracle") / "oracle"
-    run_oracle(OracleConfig(localizer=str(tiny_localizer), data=str(tiny_dataset), out=str(out),
-                            **schedule("tiny")), progress=False)
+    run_oracle(dataclasses.replace(preset("tiny"), localizer=str(tiny_localizer), data=str(tiny_dataset), out=str(out)),
+               progress=False)
     return out
 
 
 @pytest.fixture(scope="session")
 def sft_run(tiny_dataset, tiny_localizer, oracle_run, tmp_path_factory) -> Path:
     """A tiny SFT run (4 epochs) on ``oracle_run``."""
-    from activegeo.train.sft import SFTConfig, schedule, train_sft
+    from activegeo.train.sft import preset, train_sft
 
     out = tmp_path_factory.mktemp("sft") / "sft"
-    train_sft(SFTConfig(oracle=str(oracle_run), localizer=str(tiny_localizer), data=str(tiny_dataset),
-                        out=str(out), **{**schedule("tiny"), "epochs": 4}), progress=False)
+    train_sft(dataclasses.replace(preset("tiny"), oracle=str(oracle_run), localizer=str(tiny_localizer), data=str(tiny_dataset),
+                                  out=str(out), epochs=4), progress=False)
     return out

@@ -1,5 +1,6 @@
 """Passive baselines through the same trainer, checkpoints and evaluation as MoPT (issue 6)."""
 
+import dataclasses
 import json
 
 import pytest
@@ -12,15 +13,14 @@ from activegeo.eval.run import evaluate
 from activegeo.models.baselines import DetGeoStyle, ReCOTStyle
 from activegeo.models.checkpoint import load_trained_localizer
 from activegeo.models.registry import merge_settings
-from activegeo.train.localizer import LocalizerTrainConfig, schedule, train_localizer
+from activegeo.train.localizer import preset, train_localizer
 from activegeo.utils.errors import UserError
 
 
 def _train(data, out, arch, steps=30):
-    settings = schedule("tiny", "single")
-    settings["model"] = merge_settings(settings["model"], {"architecture": arch})
-    cfg = LocalizerTrainConfig(data=str(data), out=str(out), stage="single",
-                               **{**settings, "steps": steps, "log_every": 5, "checkpoint_every": steps})
+    base = preset("tiny", "single")
+    cfg = dataclasses.replace(base, data=str(data), out=str(out), steps=steps, log_every=5, checkpoint_every=steps,
+                              model=merge_settings(base.model, {"architecture": arch}))
     return train_localizer(cfg, progress=False)
 
 
@@ -43,7 +43,7 @@ def test_detgeo_trains_saves_and_loads_with_fitted_anchors(detgeo_run, tiny_data
     assert {"losses/conf", "losses/xy", "losses/wh", "losses/loss"} <= set(rows[0])
     assert rows[-1]["losses/loss"] < rows[0]["losses/loss"]
     loc, _, cfg = load_trained_localizer(detgeo_run)
-    assert isinstance(loc, DetGeoStyle) and cfg["model_resolved"]["architecture"] == "detgeo"
+    assert isinstance(loc, DetGeoStyle) and cfg["model"]["architecture"] == "detgeo"
     # anchors were fitted to the training boxes, not the defaults
     train = GeoDataset(tiny_dataset, "train")
     side = train.load_satellite(train.scenes[0]).shape[1]
@@ -68,8 +68,8 @@ def test_baseline_evaluates_passively_with_a_point_only(detgeo_run, tiny_dataset
 
 
 def test_multiview_stage_refuses_a_baseline_init(detgeo_run, tiny_dataset, tmp_path):
-    cfg = LocalizerTrainConfig(data=str(tiny_dataset), out=str(tmp_path / "mv"), stage="multiview",
-                               init=str(detgeo_run), **schedule("tiny", "multiview"))
+    cfg = dataclasses.replace(preset("tiny", "multiview"), data=str(tiny_dataset), out=str(tmp_path / "mv"), stage="multiview",
+                               init=str(detgeo_run))
     with pytest.raises(UserError, match="single-view 'detgeo' baseline"):
         train_localizer(cfg, progress=False)
 

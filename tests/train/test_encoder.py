@@ -3,24 +3,26 @@ stages leave the encoder untouched."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 import torch
 
-from activegeo.data.dataset import GeoDataset, TargetViewDataset
+import activegeo.train.common as common
+from activegeo.data.dataset import GeoDataset
+from activegeo.data.samples import TargetViewDataset
 from activegeo.models.checkpoint import load_localizer, model_dir
 from activegeo.models.reid import ReidBody, point_cell
 from activegeo.pipeline import merge_reid
-from activegeo.train import encoder as encoder_trainer
 from activegeo.train.encoder import (
     CorrespondencePairs,
-    EncoderTrainConfig,
     correspondence_loss,
     load_trained_encoder,
-    schedule,
+    preset,
     train_encoder,
 )
-from activegeo.train.localizer import LocalizerTrainConfig, train_localizer
-from activegeo.train.localizer import schedule as loc_schedule
+from activegeo.train.localizer import preset as loc_preset
+from activegeo.train.localizer import train_localizer
 from activegeo.utils.errors import UserError
 
 
@@ -70,41 +72,38 @@ def test_correspondence_loss_goes_down_on_a_fixed_batch(pairs):
 
 
 def test_encoder_run_resumes_to_the_same_weights(tiny_dataset, tmp_path, monkeypatch):
-    settings = schedule("tiny") | {"precision": "fp32"}
-    train_encoder(EncoderTrainConfig(data=str(tiny_dataset), out=str(tmp_path / "a"), **settings),
-                  progress=False)
-    real_check = encoder_trainer.check_finite
+    settings = dataclasses.replace(preset("tiny"), data=str(tiny_dataset), precision="fp32")
+    train_encoder(dataclasses.replace(settings, out=str(tmp_path / "a")), progress=False)
+    real_check = common.check_finite
 
     def crash_at_13(loss, step, run):
         if step == 13:
             raise UserError("simulated crash", run)
         real_check(loss, step, run)
 
-    monkeypatch.setattr(encoder_trainer, "check_finite", crash_at_13)
+    monkeypatch.setattr(common, "check_finite", crash_at_13)
     with pytest.raises(UserError, match="simulated crash"):
-        train_encoder(EncoderTrainConfig(data=str(tiny_dataset), out=str(tmp_path / "b"), **settings),
-                      progress=False)
-    monkeypatch.setattr(encoder_trainer, "check_finite", real_check)
-    train_encoder(EncoderTrainConfig(data=str(tiny_dataset), out=str(tmp_path / "b"), resume=True,
-                                     **settings), progress=False)
+        train_encoder(dataclasses.replace(settings, out=str(tmp_path / "b")), progress=False)
+    monkeypatch.setattr(common, "check_finite", real_check)
+    train_encoder(dataclasses.replace(settings, out=str(tmp_path / "b"), resume=True), progress=False)
     a, _ = load_trained_encoder(tmp_path / "a")
     b, numbers = load_trained_encoder(tmp_path / "b")
-    assert numbers["dim"] == settings["dim"]
+    assert numbers["dim"] == settings.dim
     for (name, x), (_, y) in zip(a.state_dict().items(), b.state_dict().items(), strict=True):
         assert torch.equal(x, y), name
 
 
 def test_stages_0_and_1_leave_the_encoder_bit_identical(tiny_dataset, tmp_path):
-    enc_run = train_encoder(EncoderTrainConfig(data=str(tiny_dataset), out=str(tmp_path / "enc"),
-                                               **{**schedule("tiny"), "steps": 4}), progress=False)
+    enc_run = train_encoder(dataclasses.replace(preset("tiny"), data=str(tiny_dataset), out=str(tmp_path / "enc"),
+                                                steps=4), progress=False)
     encoder, _ = load_trained_encoder(enc_run)
-    single = merge_reid(loc_schedule("tiny", "single"), "single") | {"steps": 4, "checkpoint_every": 4}
-    single["model"] = {**single["model"], "reid_encoder": str(enc_run)}
-    base = train_localizer(LocalizerTrainConfig(data=str(tiny_dataset), out=str(tmp_path / "base"),
-                                                **single), progress=False)
-    multi = merge_reid(loc_schedule("tiny", "multiview"), "multiview") | {"steps": 3, "checkpoint_every": 3}
-    mv = train_localizer(LocalizerTrainConfig(data=str(tiny_dataset), out=str(tmp_path / "mv"),
-                                              stage="multiview", init=str(base), **multi), progress=False)
+    single = merge_reid(loc_preset("tiny", "single"), "single")
+    single = dataclasses.replace(single, data=str(tiny_dataset), out=str(tmp_path / "base"), steps=4,
+                                 checkpoint_every=4, model={**single.model, "reid_encoder": str(enc_run)})
+    base = train_localizer(single, progress=False)
+    multi = dataclasses.replace(merge_reid(loc_preset("tiny", "multiview"), "multiview"), data=str(tiny_dataset),
+                                out=str(tmp_path / "mv"), init=str(base), steps=3, checkpoint_every=3)
+    mv = train_localizer(multi, progress=False)
     for run in (base, mv):
         loc, _, _ = load_localizer(model_dir(run))
         for side in (loc.uav_encoder, loc.sat_encoder):

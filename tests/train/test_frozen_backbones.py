@@ -1,6 +1,7 @@
 """Frozen pretrained backbones (tiny random DINOv2 + CLIP from local folders) stay frozen in
 both stages, are one instance, get no optimizer state and are referenced by checkpoints."""
 
+import dataclasses
 import json
 import shutil
 from pathlib import Path
@@ -12,9 +13,8 @@ from safetensors.torch import load_file
 from activegeo.models.checkpoint import load_localizer, save_localizer
 from activegeo.train.common import STATE_FILE, latest_checkpoint
 from activegeo.train.localizer import (
-    LocalizerTrainConfig,
     load_trained_localizer,
-    schedule,
+    preset,
     train_localizer,
 )
 from activegeo.utils.errors import UserError
@@ -28,9 +28,9 @@ def _model(dinov2, clip, **kw):
 
 
 def _train(data, out, model=None, stage="single", init=None, steps=3, **kw):
-    cfg = LocalizerTrainConfig(data=str(data), out=str(out), stage=stage, init=init,
-                               **{**schedule("tiny", stage), "steps": steps, "checkpoint_every": steps,
-                                  "log_every": steps, **({"model": model} if model else {}), **kw})
+    cfg = dataclasses.replace(preset("tiny", stage), data=str(data), out=str(out), stage=stage, init=init,
+                              steps=steps, checkpoint_every=steps, log_every=steps,
+                              **({"model": model} if model else {}), **kw)
     train_localizer(cfg, progress=False)
     return latest_checkpoint(Path(out))[0]
 

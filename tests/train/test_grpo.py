@@ -1,6 +1,7 @@
 """GRPO on the tiny preset: a few iterations with finite logs and acting clipping,
 rollouts seeded per episode, the flat decision batch, the selection rule, two gloo processes."""
 
+import dataclasses
 import json
 import math
 import os
@@ -18,10 +19,9 @@ from activegeo.models.feature_cache import FeatureCache
 from activegeo.policy.checkpoint import load_trained_policy
 from activegeo.rollout.rewards import RewardConfig, episode_rewards
 from activegeo.train.grpo import (
-    GRPOConfig,
     decision_batch,
+    preset,
     rollout,
-    schedule,
     select_entry,
     train_grpo,
 )
@@ -37,8 +37,7 @@ def _log(run):
 
 def test_a_few_iterations_log_finite_values_and_clipping_acts(tiny_dataset, tiny_localizer, sft_run, tmp_path):
     out = tmp_path / "grpo"
-    cfg = GRPOConfig(sft=str(sft_run), localizer=str(tiny_localizer), data=str(tiny_dataset), out=str(out),
-                     **{**schedule("tiny"), "lam_move": 1e-4})
+    cfg = dataclasses.replace(preset("tiny"), sft=str(sft_run), localizer=str(tiny_localizer), data=str(tiny_dataset), out=str(out), **{"lam_move": 1e-4})
     train_grpo(cfg, progress=False)
     rows = _log(out)
     assert [r["step"] for r in rows] == [1, 2, 3, 4]  # 8 episodes / 2 per batch
@@ -97,6 +96,6 @@ def test_two_process_gloo_run(tiny_dataset, tiny_localizer, sft_run, tmp_path):
         capture_output=True, text=True, timeout=240, env={**os.environ, "OMP_NUM_THREADS": "1"})
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert latest_checkpoint(out)[1] == {"step": 2, "dir": "ckpt-0000002", "done": True}
-    assert json.loads((out / "train_config.json").read_text())["world_size"] == 2
+    assert json.loads((out / "run.json").read_text())["world_size"] == 2
     rows = _log(out)
     assert len(rows) == 2 and all(math.isfinite(r["charts/reward_mean"]) for r in rows)

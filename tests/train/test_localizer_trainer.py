@@ -1,5 +1,6 @@
 """The localizer trainer on the tiny preset: loss falls, resume is exact, DDP runs."""
 
+import dataclasses
 import json
 import os
 import shutil
@@ -14,13 +15,12 @@ from safetensors.torch import load_file
 import activegeo.train.common as common
 import activegeo.train.localizer as trainer
 from activegeo.models.checkpoint import latest_checkpoint
-from activegeo.train.localizer import LocalizerTrainConfig, schedule, train_localizer
+from activegeo.train.localizer import preset, train_localizer
 from activegeo.utils.errors import UserError
 
 
 def _cfg(data, out, stage="single", **kw):
-    return LocalizerTrainConfig(data=str(data), out=str(out), stage=stage,
-                                **{**schedule("tiny", stage), **kw})
+    return dataclasses.replace(preset("tiny", stage), data=str(data), out=str(out), stage=stage, **{**kw})
 
 
 def _weights(run):
@@ -46,7 +46,8 @@ def test_single_view_loss_falls_and_checkpoint_is_published(base_run):
     folder, info = latest_checkpoint(base_run)
     assert info["done"] and info["step"] == 60
     cfg = json.loads((base_run / "train_config.json").read_text())
-    assert cfg["stage"] == "single" and cfg["model_resolved"]["d"] == 32
+    facts = json.loads((base_run / "run.json").read_text())
+    assert cfg["stage"] == "single" and facts["model_resolved"]["d"] == 32
 
 
 def test_resume_after_interruption_gives_the_same_weights(tiny_dataset, tmp_path, monkeypatch):
@@ -134,5 +135,4 @@ def test_two_process_gloo_run(tiny_dataset, tmp_path):
         capture_output=True, text=True, timeout=240, env=env)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert latest_checkpoint(out)[1] == {"step": 4, "dir": "ckpt-0000004", "done": True}
-    cfg = json.loads((out / "train_config.json").read_text())
-    assert cfg["world_size"] == 2
+    assert json.loads((out / "run.json").read_text())["world_size"] == 2

@@ -1,6 +1,7 @@
 """SFT on the tiny oracle trajectories: the loss falls, the kept policy is the best val
 epoch, resume is exact, and two gloo processes run it."""
 
+import dataclasses
 import json
 import os
 import shutil
@@ -20,10 +21,9 @@ from activegeo.policy.checkpoint import load_trained_policy
 from activegeo.train.common import DistContext
 from activegeo.train.oracle import select_episodes
 from activegeo.train.sft import (
-    SFTConfig,
     best_entry,
     closed_loop,
-    schedule,
+    preset,
     stop_balance_weight,
     train_sft,
 )
@@ -33,8 +33,7 @@ TORCHRUN = shutil.which("torchrun") or str(Path(sys.executable).with_name("torch
 
 
 def _cfg(data, loc, oracle, out, **kw):
-    return SFTConfig(oracle=str(oracle), localizer=str(loc), data=str(data), out=str(out),
-                     **{**schedule("tiny"), **kw})
+    return dataclasses.replace(preset("tiny"), oracle=str(oracle), localizer=str(loc), data=str(data), out=str(out), **{**kw})
 
 
 def _log(run):
@@ -56,7 +55,7 @@ def test_loss_falls_and_the_kept_policy_is_the_best_val_epoch(sft_run, tiny_data
     loc, tok, _ = load_trained_localizer(tiny_localizer)
     val = GeoDataset(tiny_dataset, "val")
     policy, cfg = load_trained_policy(sft_run)
-    precision = cfg["precision_resolved"]
+    precision = json.loads((sft_run / "run.json").read_text())["precision_resolved"]
     again = closed_loop(loc, tok, val, select_episodes(val, cfg["val_max_episodes"], 0), policy, "P+B+L",
                         FeatureCache(loc, val, "cpu", precision=precision), DistContext(), precision=precision)
     assert again["miou"] == pytest.approx(m["miou"], abs=1e-9)
@@ -104,8 +103,9 @@ def test_stop_balance_weight_and_its_run(sft_run, tiny_dataset, tiny_localizer, 
                     progress=False)
     actions = load_file(str(oracle_run / "trajectories.safetensors"))["action"]
     saved = json.loads((run / "train_config.json").read_text())
-    assert saved["stop_balance"] and saved["continue_weight"] == stop_balance_weight(actions)
-    assert json.loads((sft_run / "train_config.json").read_text())["continue_weight"] == 1.0  # plain BCE
+    facts = json.loads((run / "run.json").read_text())
+    assert saved["stop_balance"] and facts["continue_weight"] == stop_balance_weight(actions)
+    assert json.loads((sft_run / "run.json").read_text())["continue_weight"] == 1.0  # plain BCE
 
 
 def test_refuses_trajectories_of_another_localizer(tiny_dataset, oracle_run, tmp_path):
@@ -129,7 +129,7 @@ def test_two_process_gloo_run(tiny_dataset, tiny_localizer, oracle_run, tmp_path
         capture_output=True, text=True, timeout=240, env={**os.environ, "OMP_NUM_THREADS": "1"})
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert latest_checkpoint(out)[1] == {"step": 2, "dir": "ckpt-0000002", "done": True}
-    assert json.loads((out / "train_config.json").read_text())["world_size"] == 2
+    assert json.loads((out / "run.json").read_text())["world_size"] == 2
     m = json.loads((out / "metrics.json").read_text())
     assert m["episodes"] == 16 and len(m["history"]) == 2
     assert "selected step" in proc.stdout

@@ -2,15 +2,17 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import pytest
 import torch
 
-from activegeo.data.dataset import GeoDataset, TargetViewDataset
+from activegeo.data.dataset import GeoDataset
+from activegeo.data.samples import TargetViewDataset
 from activegeo.train import localizer as trainer
 from activegeo.train.common import DistContext
-from activegeo.train.localizer import LocalizerTrainConfig, schedule, train_localizer
+from activegeo.train.localizer import preset, train_localizer
 from activegeo.utils.errors import UserError
 from activegeo.utils.precision import autocast, cpu_has_fast_bf16, resolve_precision, to_fp32
 
@@ -38,27 +40,27 @@ def test_autocast_runs_matmuls_in_bf16_and_to_fp32_casts_back():
 
 
 def test_precision_round_trips_through_the_saved_config(tiny_dataset, tmp_path):
-    settings = schedule("tiny", "single") | {"steps": 2, "checkpoint_every": 2, "precision": "bf16"}
-    settings["model"] = {**settings["model"], "image_backbone": "cnn"}
-    run = train_localizer(LocalizerTrainConfig(data=str(tiny_dataset), out=str(tmp_path / "r"), **settings),
-                          progress=False)
+    base = preset("tiny", "single")
+    run = train_localizer(dataclasses.replace(base, data=str(tiny_dataset), out=str(tmp_path / "r"), steps=2,
+                                              checkpoint_every=2, precision="bf16",
+                                              model={**base.model, "image_backbone": "cnn"}), progress=False)
     saved = json.loads((run / "train_config.json").read_text())
-    assert saved["precision"] == "bf16" and saved["precision_resolved"] == "bf16"
-    assert LocalizerTrainConfig(**{k: saved[k] for k in ("data", "out", "precision")}).precision == "bf16"
+    facts = json.loads((run / "run.json").read_text())
+    assert saved["precision"] == "bf16" and facts["precision_resolved"] == "bf16"
+    assert dataclasses.replace(base, **{k: saved[k] for k in ("data", "out", "precision")}).precision == "bf16"
 
 
 def test_a_bf16_step_gives_a_finite_loss_close_to_fp32(tiny_dataset):
-    settings = schedule("tiny", "single")
-    settings["model"] = {**settings["model"], "image_backbone": "cnn"}
-    cfg = LocalizerTrainConfig(data=str(tiny_dataset), out="unused", **settings)
+    base = preset("tiny", "single")
+    cfg = dataclasses.replace(base, data=str(tiny_dataset), out="unused", model={**base.model, "image_backbone": "cnn"})
     train = GeoDataset(tiny_dataset, "train")
     samples = TargetViewDataset(train)
     torch.manual_seed(0)
-    loc, tok, _ = trainer._build_or_resume(cfg, train, tiny_dataset / "no-run")
+    loc, tok, _ = trainer._build_or_resume(cfg, train, None)
     losses = {}
     for precision in ("fp32", "bf16"):
         g = torch.Generator()
-        terms = trainer._single_step(cfg, loc, loc, samples, tok, 0, DistContext(), g, precision)
+        terms = trainer._single_step(cfg, loc, samples, tok, 0, DistContext(), g, precision)
         assert terms["loss"].dtype == torch.float32
         losses[precision] = float(terms["loss"])
     assert torch.isfinite(torch.tensor(losses["bf16"]))

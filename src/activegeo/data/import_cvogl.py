@@ -38,7 +38,7 @@ import torch
 from PIL import Image
 from tqdm import tqdm
 
-from activegeo.data.dataset import (
+from activegeo.data.layout import (
     DEFAULT_NUM_VIEWS,
     FORMAT,
     FORMAT_VERSION,

@@ -8,7 +8,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from activegeo.data.dataset import GeoDataset, read_manifest
+from activegeo.data.dataset import GeoDataset
+from activegeo.data.schema import read_manifest
 from activegeo.utils.errors import UserError
 from activegeo.utils.io import sha256_file
 

@@ -18,10 +18,43 @@ from activegeo.eval.metrics import clustered_se, degrees_flown, summarize, view_
 from activegeo.models.feature_cache import FeatureCache
 from activegeo.models.prompt_encoder import PromptBatch, make_prompt_batch, parse_prompt_spec
 from activegeo.rollout.engine import EpisodeRecord, EpisodeSpec, run_episodes
+from activegeo.utils.config import input_path, output_path
 from activegeo.utils.io import atomic_write_json, atomic_write_jsonl
 from activegeo.utils.precision import resolve_precision
 
 TEST_PROMPTS = ("P", "B", "L", "P+B", "P+L", "B+L", "P+B+L")
+
+
+@dataclasses.dataclass
+class EvalConfig:
+    """Settings of one evaluation (``activegeo eval``; saved in ``eval_config.json``)."""
+
+    localizer: str = input_path()
+    """Localizer run folder."""
+    data: str = input_path()
+    """Dataset root."""
+    out: str = output_path()
+    """Folder for metrics.json, episodes.jsonl and eval_config.json."""
+    split: str = "test"
+    """Split whose episodes are evaluated."""
+    prompt: str = "P+B+L"
+    """P, B, L or a '+'-joined mix."""
+    policy: str = "passive"
+    """passive | fixed-k | random | best-order | oracle | a policy run folder."""
+    k: str = "2"
+    """fixed-k: 1..4 or 'random' (uniform in 1..4)."""
+    seed: int = 0
+    """Seed of the random policies and the episode subset."""
+    batch_size: int = 256
+    """Episodes stepped together (1 = one at a time)."""
+    max_episodes: int | None = None
+    """A seeded random subset of the split's episodes."""
+    cache_dir: str | None = None
+    """Spill encoded scene features to this folder (reused across runs)."""
+    max_cached_scenes: int | None = None
+    """Scenes kept in memory at once (least recently used go to cache_dir or are re-encoded)."""
+    precision: str = "auto"
+    """The localizer's forward precision: fp32, bf16 or auto (bf16 where the hardware has fast bf16)."""
 ZEROSHOT_PROMPTS = ("P", "B", "P+B")
 
 

@@ -11,8 +11,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from activegeo.data.dataset import GeoDataset, TargetViewDataset, to_tensor
-from activegeo.geometry.boxes import cxcywh_to_xyxy, denormalize, normalize, xyxy_to_cxcywh
+from activegeo.data.dataset import GeoDataset
+from activegeo.data.samples import TargetViewDataset
 from activegeo.models.prompt_encoder import PROMPT_PARTS
 from activegeo.utils.seeding import derive_seed
 
@@ -24,17 +24,6 @@ PROMPT_SUBSETS = [
 
 def step_generator(seed: int, step: int, rank: int, purpose: str) -> torch.Generator:
     return torch.Generator().manual_seed(derive_seed(seed, purpose, step, rank))
-
-
-def prompt_item(target, view_id: int, view_px: int) -> dict:
-    """The prompt a user would give in view ``view_id``: point and box (None where the
-    annotation has no box, e.g. CVOGL) in UAV pixels, text."""
-    box = target.views[view_id - 1]
-    point = target.points[view_id - 1]
-    box_px = None if box is None else cxcywh_to_xyxy(denormalize(np.asarray(box, float), view_px, view_px))
-    if point is None:
-        point = ((box_px[0] + box_px[2]) / 2, (box_px[1] + box_px[3]) / 2)
-    return {"point": point, "box": None if box_px is None else box_px.tolist(), "text": target.text}
 
 
 def random_subsets(n: int, g: torch.Generator, has_text: list[bool], has_box: list[bool] | None = None) -> list[frozenset]:
@@ -62,24 +51,14 @@ class SingleViewBatch:
 
 def single_view_batch(samples: TargetViewDataset, batch_size: int, seed: int, step: int,
                       rank: int = 0) -> SingleViewBatch:
-    """Draw ``batch_size`` (scene, target, view) samples with replacement."""
+    """Draw ``batch_size`` samples (``samples[i]``) with replacement."""
     g = step_generator(seed, step, rank, "single-view-batch")
-    idx = torch.randint(len(samples), (batch_size,), generator=g).tolist()
-    ds = samples.ds
-    views, sats, targets, items = [], [], [], []
-    for i in idx:
-        scene, target_id, view_id = samples.samples[i]
-        t = ds.target(scene, target_id)
-        view = samples.view(scene, view_id)
-        sat = samples.satellite(scene)
-        views.append(to_tensor(view))
-        sats.append(to_tensor(sat))
-        sat_h, sat_w = sat.shape[:2]
-        targets.append(torch.as_tensor(xyxy_to_cxcywh(normalize(t.sat_box, sat_w, sat_h)), dtype=torch.float32))
-        items.append(prompt_item(t, view_id, view.shape[1]))
+    drawn = [samples[i] for i in torch.randint(len(samples), (batch_size,), generator=g).tolist()]
+    items = [s["prompt"] for s in drawn]
     subsets = random_subsets(batch_size, g, [bool(it["text"]) for it in items],
                              [it["box"] is not None for it in items])
-    return SingleViewBatch(torch.stack(views), torch.stack(sats), torch.stack(targets), items, subsets)
+    return SingleViewBatch(*(torch.stack([s[k] for s in drawn]) for k in ("view", "satellite", "target")),
+                           items, subsets)
 
 
 @dataclass

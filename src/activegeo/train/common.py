@@ -24,11 +24,24 @@ import torch
 import torch.distributed as dist
 from tqdm import tqdm
 
-from activegeo.models.checkpoint import CONFIG_FILE, LATEST_FILE, checkpoint_dir, latest_checkpoint
+from activegeo.data.layout import dataset_fingerprint
+from activegeo.models.checkpoint import (
+    CONFIG,
+    CONFIG_FILE,
+    LATEST_FILE,
+    checkpoint_dir,
+    latest_checkpoint,
+    model_dir,
+)
+from activegeo.policy.checkpoint import BEST_DIR
+from activegeo.utils.config import NOT_KEYED, describe_difference, jsonable, path_kind, settings_key
 from activegeo.utils.errors import UserError
-from activegeo.utils.io import atomic_path, atomic_write_json
+from activegeo.utils.io import atomic_path, atomic_write_json, read_json, sha256_file
+from activegeo.utils.precision import resolve_precision
 
 STATE_FILE = "train_state.pt"
+RUN_FILE = "run.json"
+TRAJECTORIES = "trajectories.safetensors"
 
 
 @dataclass
@@ -160,10 +173,58 @@ def load_training_state(ckpt_dir: Path, optimizer, scheduler) -> tuple[int, dict
     return int(payload["step"]), payload["extra"]
 
 
-def save_config(run_dir: Path, config: Any) -> None:
-    """The resolved config as JSON beside every checkpoint and result."""
-    obj = dataclasses.asdict(config) if dataclasses.is_dataclass(config) else dict(config)
-    atomic_write_json(Path(run_dir) / CONFIG_FILE, _jsonable(obj))
+# --- run keys ------------------------------------------------------------------------------
+class StaleRun(UserError):
+    """A run folder made with other settings than the ones asked for."""
+
+
+def input_identity(path: str | Path) -> str:
+    """What a run reads at ``path``, by content: the sha256 of the weights a run serves (its
+    ``best`` policy, else its newest checkpoint), of an oracle run's trajectories, or the
+    fingerprint of a dataset."""
+    path = Path(path)
+    if (path / BEST_DIR / CONFIG).is_file():
+        return str(read_json(path / BEST_DIR / CONFIG)["weights_sha256"])
+    if (path / LATEST_FILE).is_file():
+        return str(read_json(model_dir(path) / CONFIG)["weights_sha256"])
+    if (path / TRAJECTORIES).is_file():
+        return sha256_file(path / TRAJECTORIES)
+    return dataset_fingerprint(path)
+
+
+def run_key(cfg) -> dict:
+    """``{"key", "settings"}`` of a run: its settings dataclass without the output folder and
+    the fields of :data:`~activegeo.utils.config.NOT_KEYED`, every input path replaced by
+    :func:`input_identity` of what it holds."""
+    settings = {}
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if f.name in NOT_KEYED or path_kind(f) == "output":
+            continue
+        if f.name == "precision":  # what the run computes in: auto resolves by the hardware
+            value = resolve_precision(value, "cuda" if torch.cuda.is_available() else "cpu")
+        settings[f.name] = input_identity(value) if path_kind(f) == "input" and value else value
+    return settings_key(settings)
+
+
+def check_run_key(run_dir: Path, key: dict) -> None:
+    """Refuse to continue a run folder made with other settings (one line naming the first
+    difference); an empty or absent folder is fine."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir() or not any(run_dir.iterdir()):
+        return
+    path = run_dir / RUN_FILE
+    stored = read_json(path) if path.is_file() else None
+    if stored is None or stored.get("key") != key["key"]:
+        why = describe_difference(stored.get("settings") if stored else None, key["settings"])
+        raise StaleRun(f"run folder was made with other settings ({why}); pick another --out", run_dir)
+
+
+def save_run(run_dir: Path, cfg, key: dict, **facts) -> None:
+    """``train_config.json`` (the settings dataclass as it is) and ``run.json`` (its key plus
+    ``facts`` the run resolved, e.g. ``world_size`` or the built model's settings)."""
+    atomic_write_json(Path(run_dir) / CONFIG_FILE, jsonable(cfg))
+    atomic_write_json(Path(run_dir) / RUN_FILE, jsonable({**key, **facts}))
 
 
 
@@ -186,16 +247,6 @@ def publish_checkpoint(run_dir: Path, step: int, done: bool = False) -> None:
 
 
 
-
-
-def _jsonable(obj):
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, Path):
-        return str(obj)
-    return obj
 
 
 def check_finite(loss: torch.Tensor, step: int, run_dir: Path) -> None:

@@ -12,6 +12,7 @@ Batches are a pure function of (seed, step, rank), so ``--resume`` continues exa
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import time
 from dataclasses import dataclass
@@ -20,7 +21,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from activegeo.data.dataset import GeoDataset, TargetViewDataset, to_tensor
+from activegeo.data.dataset import GeoDataset
+from activegeo.data.samples import TargetViewDataset, to_tensor
 from activegeo.models.checkpoint import (
     checkpoint_dir,
     load_state_strict,
@@ -31,17 +33,20 @@ from activegeo.models.checkpoint import (
 from activegeo.models.reid import ReidBody, cell_infonce, point_cell
 from activegeo.train.common import (
     DistContext,
+    check_run_key,
     init_distributed,
     is_finished,
     load_training_state,
     optimizer_step,
     publish_checkpoint,
-    save_config,
+    run_key,
+    save_run,
     save_training_state,
     start_or_resume,
     training_loop,
     warmup_cosine,
 )
+from activegeo.utils.config import input_path, output_path
 from activegeo.utils.errors import UserError
 from activegeo.utils.precision import autocast, resolve_precision
 from activegeo.utils.seeding import derive_seed, seed_everything
@@ -53,11 +58,12 @@ KIND = "reid-encoder"
 class EncoderTrainConfig:
     """Settings of one view-robust encoder run (saved as ``train_config.json``)."""
 
-    data: str
+    data: str = input_path()
     """Dataset root (SPEC §3 layout); trains on its ``train`` split."""
-    out: str
+    out: str = output_path()
     """Run folder: checkpoints, logs, resolved config."""
     steps: int = 2000
+    """Optimizer steps."""
     batch_size: int = 32
     """Scene / view-pair samples per step."""
     lr: float = 2e-3
@@ -71,28 +77,33 @@ class EncoderTrainConfig:
     dim: int = 64
     """Embedding width e."""
     widths: tuple[int, int, int] = (48, 96, 128)
+    """Channel widths of the encoder's three stages."""
     extra_blocks: int = 2
+    """Extra residual blocks after the last stage."""
     checkpoint_every: int = 250
+    """Steps between checkpoints (the last step is always one)."""
     log_every: int = 25
+    """Steps between logged scalars."""
     seed: int = 0
+    """Seed of the initial weights and the batches."""
     precision: str = "auto"
     """fp32, bf16 or auto (bf16 where the hardware has fast bf16 units)."""
     resume: bool = False
 
 
-SCHEDULES: dict[str, dict] = {
-    "tiny": {"steps": 20, "batch_size": 4, "warmup": 2, "checkpoint_every": 10, "log_every": 5,
-             "dim": 16, "widths": (8, 16, 16), "extra_blocks": 1},
-    "demo": {},
+_DEMO = EncoderTrainConfig()
+PRESETS: dict[str, EncoderTrainConfig] = {
+    "tiny": EncoderTrainConfig(steps=20, batch_size=4, warmup=2, checkpoint_every=10, log_every=5, dim=16,
+                               widths=(8, 16, 16), extra_blocks=1),
+    "demo": _DEMO, "paper": _DEMO, "large": _DEMO,
 }
-SCHEDULES["paper"] = SCHEDULES["large"] = SCHEDULES["demo"]
 
 
-def schedule(preset: str) -> dict:
-    """A preset's encoder settings."""
-    if preset not in SCHEDULES:
-        raise UserError(f"unknown schedule preset {preset!r} (choose from {sorted(SCHEDULES)})")
-    return dict(SCHEDULES[preset])
+def preset(name: str) -> EncoderTrainConfig:
+    """A copy of preset ``name``'s encoder settings."""
+    if name not in PRESETS:
+        raise UserError(f"unknown preset {name!r} (choose from {sorted(PRESETS)})")
+    return copy.deepcopy(PRESETS[name])
 
 
 @dataclass
@@ -172,6 +183,8 @@ def train_encoder(cfg: EncoderTrainConfig, ctx: DistContext | None = None, progr
     """Train (or resume) one encoder run; returns the run folder. Rank 0 saves."""
     ctx = ctx or init_distributed()
     run = Path(cfg.out)
+    key = run_key(cfg)
+    check_run_key(run, key)
     found = start_or_resume(run, cfg.resume)
     if is_finished(found):
         return run
@@ -188,8 +201,7 @@ def train_encoder(cfg: EncoderTrainConfig, ctx: DistContext | None = None, progr
     start = load_training_state(found[0], opt, sched)[0] if found is not None else 0
     if ctx.is_main:
         run.mkdir(parents=True, exist_ok=True)
-        save_config(run, dataclasses.asdict(cfg) | {"world_size": ctx.world_size,
-                                                    "precision_resolved": precision})
+        save_run(run, cfg, key, world_size=ctx.world_size, precision_resolved=precision)
     t0 = time.time()
     with training_loop(run, ctx, start, cfg.steps, "train encoder", progress) as (bar, logger):
         for step in bar:

@@ -25,7 +25,7 @@ SFT policy's (measured on the same val episodes before training), the best val m
 
 from __future__ import annotations
 
-import dataclasses
+import copy
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -41,12 +41,14 @@ from activegeo.rollout.engine import Decision, EpisodeRecord, StepContext, run_e
 from activegeo.rollout.rewards import RewardConfig, episode_rewards, returns_to_go
 from activegeo.train.common import (
     DistContext,
+    check_run_key,
     init_distributed,
     is_finished,
     load_training_state,
     optimizer_step,
     publish_checkpoint,
-    save_config,
+    run_key,
+    save_run,
     save_training_state,
     start_or_resume,
     training_loop,
@@ -59,6 +61,7 @@ from activegeo.train.sft import (
     closed_loop,
     record_selection,
 )
+from activegeo.utils.config import input_path, output_path
 from activegeo.utils.errors import UserError
 from activegeo.utils.precision import resolve_precision
 from activegeo.utils.seeding import derive_seed, seed_everything
@@ -68,11 +71,14 @@ from activegeo.utils.seeding import derive_seed, seed_everything
 class GRPOConfig:
     """Settings of one GRPO run (saved as ``train_config.json``)."""
 
-    sft: str
+    sft: str = input_path()
     """SFT run folder: the initial and the frozen reference policy (its ``best``)."""
-    localizer: str
-    data: str
-    out: str
+    localizer: str = input_path()
+    """Multi-view localizer run (frozen)."""
+    data: str = input_path()
+    """Dataset root: train episodes for rollouts, val for the selection."""
+    out: str = output_path()
+    """Run folder: checkpoints, ``best/``, logs, metrics."""
     lam: float = 0.01
     """Flat cost per extra view (paper: 0.01)."""
     lam_move: float = 0.0
@@ -82,10 +88,13 @@ class GRPOConfig:
     group: int = 32
     """Trajectories sampled per initial episode (G)."""
     epochs: int = 2
+    """Passes over the initial train episodes."""
     lr: float = 1e-5
+    """Peak AdamW learning rate."""
     beta: float = 0.02
     """Weight of the k3 KL to the SFT policy."""
     clip: float = 0.2
+    """Ratio clip epsilon of the surrogate."""
     update_passes: int = 4
     """Gradient steps on each rollout batch (so the ratio moves and clipping acts)."""
     episodes_per_batch: int = 8
@@ -95,36 +104,43 @@ class GRPOConfig:
     prompt: str = "random"
     """Rollout prompt: ``random`` subset per episode (as the oracle) or one spec."""
     warmup: int = 0
+    """Warm-up optimizer steps before the cosine decay."""
     weight_decay: float = 0.0
+    """AdamW weight decay."""
     grad_clip: float = 1.0
+    """Gradient-norm clip."""
     val_every: int = 10
     """Iterations between checkpoints + closed-loop val evaluations."""
     val_prompt: str = "P+B+L"
+    """Prompt of the closed-loop val selection."""
     val_max_episodes: int | None = None
+    """Bound the val episodes (whole scenes in a seeded order)."""
     eval_batch: int = 256
+    """Episodes stepped together in the val evaluation."""
     seed: int = 0
+    """Seed of the episode order and every rollout generator."""
     precision: str = "auto"
     """The localizer's forward precision: fp32, bf16 or auto (bf16 where the hardware has fast bf16)."""
     resume: bool = False
+    """Continue from the run's latest checkpoint."""
 
 
-SCHEDULES: dict[str, dict] = {
-    "tiny": {"epochs": 1, "group": 4, "episodes_per_batch": 2, "max_episodes": 8, "lr": 3e-3,
-             "val_every": 2, "val_max_episodes": 8},
-    # lr 1e-3: at 1e-4 the 4 passes on a rollout batch never moved a ratio past the clip
-    # (clip fraction 0.000 in every demo run); at 1e-3 it is 0.013-0.020 and the greedy val
-    # result is the same
-    "demo": {"epochs": 2, "group": 32, "episodes_per_batch": 8, "max_episodes": 240, "lr": 1e-3,
-             "val_every": 10, "val_max_episodes": 300},
-    "paper": {"epochs": 2, "group": 32, "episodes_per_batch": 8, "lr": 1e-5, "val_every": 50},
+# demo lr 1e-3 (not the paper's 1e-5): so that the update passes move ratios past the clip
+PRESETS: dict[str, GRPOConfig] = {
+    "tiny": GRPOConfig(epochs=1, group=4, episodes_per_batch=2, max_episodes=8, lr=3e-3, val_every=2,
+                       val_max_episodes=8),
+    "demo": GRPOConfig(epochs=2, group=32, episodes_per_batch=8, max_episodes=240, lr=1e-3, val_every=10,
+                       val_max_episodes=300),
+    "paper": GRPOConfig(epochs=2, group=32, episodes_per_batch=8, lr=1e-5, val_every=50),
 }
-SCHEDULES["large"] = SCHEDULES["paper"]
+PRESETS["large"] = PRESETS["paper"]
 
 
-def schedule(preset: str) -> dict:
-    if preset not in SCHEDULES:
-        raise UserError(f"unknown schedule preset {preset!r} (choose from {sorted(SCHEDULES)})")
-    return dict(SCHEDULES[preset])
+def preset(name: str) -> GRPOConfig:
+    """A copy of preset ``name``'s GRPO settings."""
+    if name not in PRESETS:
+        raise UserError(f"unknown preset {name!r} (choose from {sorted(PRESETS)})")
+    return copy.deepcopy(PRESETS[name])
 
 
 class GroupSampler:
@@ -230,6 +246,8 @@ def train_grpo(cfg: GRPOConfig, ctx: DistContext | None = None, progress: bool =
     """Train (or resume) one GRPO run; returns the run folder."""
     ctx = ctx or init_distributed()
     run = Path(cfg.out)
+    key = run_key(cfg)
+    check_run_key(run, key)
     found = start_or_resume(run, cfg.resume)
     if is_finished(found):
         return run
@@ -273,9 +291,8 @@ def train_grpo(cfg: GRPOConfig, ctx: DistContext | None = None, progress: bool =
                               precision)
     if ctx.is_main:
         run.mkdir(parents=True, exist_ok=True)
-        save_config(run, dataclasses.asdict(cfg) | {"world_size": ctx.world_size, "sft_val": sft_val,
-                                                    "policy": dataclasses.asdict(policy.cfg),
-                                                    "precision_resolved": precision})
+        save_run(run, cfg, key, world_size=ctx.world_size, sft_val=sft_val, policy=policy.cfg,
+                 precision_resolved=precision)
     cache = FeatureCache(loc, train, ctx.device, precision=precision)
     with training_loop(run, ctx, start, total, "train grpo", progress) as (bar, logger):
         for it in bar:

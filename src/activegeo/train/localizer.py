@@ -12,7 +12,7 @@ so ``--resume`` continues exactly where a killed run stopped.
 
 from __future__ import annotations
 
-import dataclasses
+import copy
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,7 +20,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from activegeo.data.dataset import GeoDataset, TargetViewDataset
+from activegeo.data.dataset import GeoDataset
+from activegeo.data.samples import TargetViewDataset, prompt_item, satellite_target
 from activegeo.models.augment import augment_batch
 from activegeo.models.baselines import kmeans_anchors, needs_anchors
 from activegeo.models.checkpoint import (
@@ -35,25 +36,23 @@ from activegeo.models.prompt_encoder import make_prompt_batch
 from activegeo.models.registry import architecture_of, build_model, is_multiview
 from activegeo.models.reid import point_cell
 from activegeo.models.tokenizer import HFTokenizer, WordTokenizer
-from activegeo.train.batches import (
-    prompt_item,
-    random_subsets,
-    sample_trajectories,
-    single_view_batch,
-)
+from activegeo.train.batches import random_subsets, sample_trajectories, single_view_batch
 from activegeo.train.common import (
     DistContext,
+    check_run_key,
     init_distributed,
     is_finished,
     load_training_state,
     optimizer_step,
     publish_checkpoint,
-    save_config,
+    run_key,
+    save_run,
     save_training_state,
     start_or_resume,
     training_loop,
     warmup_cosine,
 )
+from activegeo.utils.config import input_path, output_path
 from activegeo.utils.errors import UserError
 from activegeo.utils.precision import autocast, resolve_precision, to_fp32
 from activegeo.utils.seeding import seed_everything
@@ -63,32 +62,46 @@ from activegeo.utils.seeding import seed_everything
 class LocalizerTrainConfig:
     """Settings of one localizer training run (saved as ``train_config.json``)."""
 
-    data: str
+    data: str = input_path()
     """Dataset root (SPEC §3 layout)."""
-    out: str
+    out: str = output_path()
     """Run folder: checkpoints, logs, resolved config."""
     stage: str = "single"
     """``single`` (MoPT base, whole model) or ``multiview`` (Attn_mv + decoder)."""
-    init: str | None = None
+    init: str | None = input_path(None)
     """Single-view run folder to start stage multiview from (required there)."""
     steps: int = 2000
+    """Optimizer steps."""
     batch_size: int = 32
+    """Samples (trajectories in stage multiview) per step and process."""
     lr: float = 5e-4
+    """Peak AdamW learning rate."""
     warmup: int = 100
+    """Linear warm-up steps before the cosine decay."""
     weight_decay: float = 1e-4
+    """AdamW weight decay."""
     grad_clip: float = 1.0
+    """Gradient-norm clip."""
     checkpoint_every: int = 250
+    """Steps between checkpoints (the last step is always one)."""
     log_every: int = 25
+    """Steps between logged scalars."""
     seed: int = 0
+    """Seed of the initial weights, batches and augmentation."""
     aux_centre: bool = True
     """Target-centre CE on the satellite cell logits (ours, SPEC §5)."""
     dihedral: bool = True
     """Dihedral satellite augmentation with world-frame words rotated (stage single only)."""
     min_obs: int = 2
+    """Stage multiview: fewest observations of a training trajectory."""
     max_obs: int = 4
+    """Stage multiview: most observations of a training trajectory."""
     use_pi: bool = True
+    """Stage multiview: the Preserve-Improve loss (off: ablation)."""
     tau: float = 0.5
+    """Success IoU threshold τ of the Preserve-Improve loss."""
     pi_weights: tuple[float, float, float] = (3.0, 1.0, 0.5)
+    """Preserve-Improve weights (w_s, w_m, w_r)."""
     every_step: bool = False
     """Supervise every step instead of first + final (ablation)."""
     reuse_init: bool = False
@@ -97,7 +110,7 @@ class LocalizerTrainConfig:
     """Stage multiview starts Attn_mv as a copy of the trained Attn_init (it already knows how
     to read a view) instead of the base's untrained Attn_mv."""
     max_scenes: int | None = None
-    """Multiview: train on at most this many training scenes (bounds the feature cache)."""
+    """Stage multiview: train on at most this many training scenes (bounds the feature cache)."""
     aux_ground: float = 1.0
     """Stage single with re-id (``image_backbone=dual``): weight of the grounding head's
     cross-entropy against the target's cell in the prompt's own view (ours)."""
@@ -107,46 +120,45 @@ class LocalizerTrainConfig:
     precision: str = "auto"
     """fp32, bf16 or auto (bf16 autocast where the hardware has fast bf16 units)."""
     model: dict = field(default_factory=dict)
-    """Localizer builder settings (stage single; see models.localizer.DEFAULTS)."""
+    """Stage single: an architecture NAME (mopt; or a passive baseline: detgeo, ocgnet, recot,
+    trogeo) or a builder setting KEY=VALUE (models.localizer.DEFAULTS), e.g. d=96,
+    image_backbone=dinov2, dinov2_path=/models/dinov2."""
     pretrained_lr_mult: float = 0.1
     """lr multiplier of pretrained backbones fine-tuned with ``--model freeze_pretrained=false``."""
     resume: bool = False
+    """Continue from the run's latest checkpoint."""
 
 
 # the re-identification auxiliary's answer: the target's cell in a view that shows this much of it
 REID_MIN_VISIBILITY = 0.15
 
-# schedules per preset; the demo ones fit the 30-minute demo on 2 CPU cores
-SCHEDULES: dict[str, dict[str, dict]] = {
-    "tiny": {
-        "single": {"steps": 40, "batch_size": 8, "lr": 1e-3, "warmup": 5, "checkpoint_every": 20,
-                   "log_every": 10, "model": {"d": 32, "ffn": 64, "num_queries": 4, "decoder_layers": 1,
-                                               "cnn_widths": [8, 16, 32]}},
-        "multiview": {"steps": 20, "batch_size": 8, "lr": 5e-4, "warmup": 2, "checkpoint_every": 10,
-                      "log_every": 5},
-        "baseline": {"steps": 20, "batch_size": 8, "lr": 1e-3, "warmup": 5, "checkpoint_every": 10,
-                     "log_every": 5, "model": {"d": 32, "cnn_widths": [8, 16, 32]}},
-    },
-    "demo": {
-        # lr 1e-3 for 5,000 steps: test mIoU 0.392, against 0.270 for 5e-4 x 4,000 and 0.347
-        # for 5e-4 x 8,000 (one run each, seed 0)
-        "single": {"steps": 5000, "batch_size": 32, "lr": 1e-3, "warmup": 150, "checkpoint_every": 250},
-        "multiview": {"steps": 1500, "batch_size": 32, "lr": 2e-4, "warmup": 50, "checkpoint_every": 250,
-                      "max_scenes": 600},
-        # the passive baselines of Table 1(a) (stage single): a shorter schedule than MoPT's
-        # 5,000 steps, for CPU time (0.26-0.77 s a step on 1 thread, against MoPT's 0.17 on 2)
-        "baseline": {"steps": 1500, "batch_size": 32, "lr": 5e-4, "warmup": 150, "checkpoint_every": 250},
-    },
+# presets: the demo ones fit the 30-minute demo on 2 CPU cores; "baseline" is stage single of a
+# passive baseline (Table 1(a)), shorter than MoPT's for CPU time
+_TINY_MODEL = {"d": 32, "ffn": 64, "num_queries": 4, "decoder_layers": 1, "cnn_widths": [8, 16, 32]}
+_DEMO = {
+    "single": LocalizerTrainConfig(steps=5000, batch_size=32, lr=1e-3, warmup=150, checkpoint_every=250),
+    "multiview": LocalizerTrainConfig(stage="multiview", steps=1500, batch_size=32, lr=2e-4, warmup=50,
+                                      checkpoint_every=250, max_scenes=600),
+    "baseline": LocalizerTrainConfig(steps=1500, batch_size=32, lr=5e-4, warmup=150, checkpoint_every=250),
 }
-SCHEDULES["paper"] = SCHEDULES["large"] = SCHEDULES["demo"]
+PRESETS: dict[str, dict[str, LocalizerTrainConfig]] = {
+    "tiny": {
+        "single": LocalizerTrainConfig(steps=40, batch_size=8, lr=1e-3, warmup=5, checkpoint_every=20,
+                                       log_every=10, model=_TINY_MODEL),
+        "multiview": LocalizerTrainConfig(stage="multiview", steps=20, batch_size=8, lr=5e-4, warmup=2,
+                                          checkpoint_every=10, log_every=5),
+        "baseline": LocalizerTrainConfig(steps=20, batch_size=8, lr=1e-3, warmup=5, checkpoint_every=10,
+                                         log_every=5, model={"d": 32, "cnn_widths": [8, 16, 32]}),
+    },
+    "demo": _DEMO, "paper": _DEMO, "large": _DEMO,
+}
 
 
-def schedule(preset: str, stage: str) -> dict:
-    """A preset's settings for ``stage`` (single, multiview, or baseline: stage single of a
-    passive baseline)."""
-    if preset not in SCHEDULES:
-        raise UserError(f"unknown schedule preset {preset!r} (choose from {sorted(SCHEDULES)})")
-    return dict(SCHEDULES[preset][stage])
+def preset(name: str, stage: str = "single") -> LocalizerTrainConfig:
+    """A copy of preset ``name``'s settings for ``stage`` (single, multiview, or baseline)."""
+    if name not in PRESETS:
+        raise UserError(f"unknown preset {name!r} (choose from {sorted(PRESETS)})")
+    return copy.deepcopy(PRESETS[name][stage])
 
 
 def _build_or_resume(cfg: LocalizerTrainConfig, train: GeoDataset, found: tuple[Path, dict] | None):
@@ -286,9 +298,7 @@ def _multiview_step(cfg, loc, samples, tok, cache, step, ctx, precision):
             if t.points[v - 1] is not None and t.visibility[v - 1] >= REID_MIN_VISIBILITY:
                 reid_cells[i, j] = point_cell(t.points[v - 1], loc.config["uav_px"],
                                               loc.uav_encoder.grid(loc.config["uav_px"]))
-        sat_px = loc.config["sat_px"]
-        x0, y0, x1, y1 = (float(v) / sat_px for v in t.sat_box)
-        targets.append([(x0 + x1) / 2, (y0 + y1) / 2, x1 - x0, y1 - y0])
+        targets.append(satellite_target(t, loc.config["sat_px"], loc.config["sat_px"]))
     subsets = random_subsets(len(trajs), g, [bool(it["text"]) for it in items])
     prompt = make_prompt_batch(items, loc.config["uav_px"], tok, subsets).to(dev)
     sat = torch.stack([f.sat for f in feats]).to(dev)
@@ -298,7 +308,7 @@ def _multiview_step(cfg, loc, samples, tok, cache, step, ctx, precision):
     if not cfg.every_step:  # outs = [step 1, each sample's last step]
         mask = torch.ones(len(trajs), 2, dtype=torch.bool, device=dev)
     w_s, w_m, w_r = cfg.pi_weights
-    terms = multiview_loss(outs, torch.tensor(targets, device=dev), mask, loc.sat_grid,
+    terms = multiview_loss(outs, torch.stack(targets).to(dev), mask, loc.sat_grid,
                            weights={"centre": 1.0 if cfg.aux_centre else 0.0},
                            every_step=cfg.every_step, use_pi=cfg.use_pi, tau=cfg.tau,
                            w_s=w_s, w_m=w_m, w_r=w_r)
@@ -314,6 +324,8 @@ def train_localizer(cfg: LocalizerTrainConfig, ctx: DistContext | None = None, p
         raise UserError(f"--stage must be single or multiview (got {cfg.stage!r})")
     ctx = ctx or init_distributed()
     run = Path(cfg.out)
+    key = run_key(cfg)
+    check_run_key(run, key)
     found = start_or_resume(run, cfg.resume)
     if is_finished(found):
         return run  # finished earlier: nothing to do
@@ -335,8 +347,8 @@ def train_localizer(cfg: LocalizerTrainConfig, ctx: DistContext | None = None, p
         start, _ = load_training_state(resumed_from, opt, sched)
     if ctx.is_main:
         run.mkdir(parents=True, exist_ok=True)
-        save_config(run, dataclasses.asdict(cfg) | {"world_size": ctx.world_size, "model_resolved": loc.config,
-                                                    "precision_resolved": precision})
+        save_run(run, cfg, key, world_size=ctx.world_size, model_resolved=loc.config,
+                 precision_resolved=precision)
     cache = None
     if cfg.stage == "multiview":
         scenes = train.scenes[: cfg.max_scenes] if cfg.max_scenes else train.scenes

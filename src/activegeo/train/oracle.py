@@ -27,6 +27,7 @@ torchrun, chunk c belongs to rank ``c % world_size``; rank 0 merges.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import shutil
 from dataclasses import dataclass
@@ -46,12 +47,8 @@ from activegeo.models.prompt_encoder import PromptBatch, make_prompt_batch, pars
 from activegeo.rollout.engine import MAX_OBSERVATIONS, EpisodeRecord, EpisodeSpec, run_episodes
 from activegeo.rollout.policies import OraclePolicy
 from activegeo.train.batches import random_subsets
-from activegeo.train.common import (
-    CONFIG_FILE,
-    DistContext,
-    init_distributed,
-    save_config,
-)
+from activegeo.train.common import DistContext, check_run_key, init_distributed, run_key, save_run
+from activegeo.utils.config import input_path, output_path
 from activegeo.utils.errors import UserError
 from activegeo.utils.io import atomic_path, atomic_write_json, read_json
 from activegeo.utils.precision import resolve_precision
@@ -65,42 +62,42 @@ STOP_REASONS = ("policy", "limit", "no_views_left")
 class OracleConfig:
     """Settings of one oracle run (saved as ``train_config.json``)."""
 
-    localizer: str
+    localizer: str = input_path()
     """Multi-view localizer run folder (frozen)."""
-    data: str
+    data: str = input_path()
     """Dataset root (SPEC §3 layout)."""
-    out: str
+    out: str = output_path()
     """Output folder of the trajectories."""
     split: str = "train"
+    """Split whose episodes the oracle runs."""
     stop_iou: float = 0.70
     """Stop when the current IoU is above this (strict)."""
     min_gain: float = 0.015
     """Continue only when the best next view gains more than this (strict)."""
     max_obs: int = MAX_OBSERVATIONS
+    """Observations per episode, the initial one included."""
     max_episodes: int | None = None
     """Bound the episodes (whole scenes in a seeded order; bounds the feature cache)."""
     prompt: str = "random"
     """``random`` (a non-empty subset of P, B, L per episode) or one spec such as ``P+B+L``."""
     seed: int = 0
+    """Seed of the episode subset and of the random prompts."""
     chunk: int = 256
     """Episodes per resumable chunk (and per engine batch)."""
     precision: str = "auto"
     """The localizer's forward precision: fp32, bf16 or auto (bf16 where the hardware has fast bf16)."""
 
 
-# episode bounds per preset; the demo ones fit the demo's ~8 minutes of policy training
-SCHEDULES: dict[str, dict] = {
-    "tiny": {"chunk": 32},
-    "demo": {"max_episodes": 1500},
-    "paper": {},
-}
-SCHEDULES["large"] = SCHEDULES["paper"]
+# the demo's episode bound keeps the policy stages within the demo's ~8 minutes for them
+PRESETS: dict[str, OracleConfig] = {"tiny": OracleConfig(chunk=32), "demo": OracleConfig(max_episodes=1500),
+                                    "paper": OracleConfig(), "large": OracleConfig()}
 
 
-def schedule(preset: str) -> dict:
-    if preset not in SCHEDULES:
-        raise UserError(f"unknown schedule preset {preset!r} (choose from {sorted(SCHEDULES)})")
-    return dict(SCHEDULES[preset])
+def preset(name: str) -> OracleConfig:
+    """A copy of preset ``name``'s oracle settings."""
+    if name not in PRESETS:
+        raise UserError(f"unknown preset {name!r} (choose from {sorted(PRESETS)})")
+    return copy.deepcopy(PRESETS[name])
 
 
 # --- episodes shared by the oracle, SFT validation and GRPO ------------------------------
@@ -248,23 +245,14 @@ def _merge(chunks: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
 
 
 # --- the run -----------------------------------------------------------------------------
-def _run_config(cfg: OracleConfig, device) -> dict:
-    """What makes two runs' trajectories the same: the settings, the localizer's weights and
-    the precision it runs in."""
-    return dataclasses.asdict(cfg) | {"localizer_sha256": localizer_identity(cfg.localizer),
-                                      "precision_resolved": resolve_precision(cfg.precision, device)}
-
-
 def run_oracle(cfg: OracleConfig, ctx: DistContext | None = None, progress: bool = True) -> dict:
     """Write (or finish) the oracle trajectories of ``cfg``; returns the summary dict."""
     ctx = ctx or init_distributed()
     out = Path(cfg.out)
-    resolved = _run_config(cfg, ctx.device)
-    if (out / CONFIG_FILE).is_file():
-        before = {k: v for k, v in read_json(out / CONFIG_FILE).items() if k != "world_size"}
-        if before != {k: v for k, v in resolved.items()}:
-            raise UserError("output folder holds oracle trajectories made with other settings; "
-                            "pick another --out", out / CONFIG_FILE)
+    key = run_key(cfg)
+    check_run_key(out, key)
+    resolved = dataclasses.asdict(cfg) | {"localizer_sha256": localizer_identity(cfg.localizer),
+                                          "precision_resolved": resolve_precision(cfg.precision, ctx.device)}
     if (out / META_FILE).is_file():
         return read_json(out / META_FILE)["summary"]  # finished earlier: nothing to do
     loc, tok, _ = load_trained_localizer(cfg.localizer, device=ctx.device)
@@ -273,7 +261,8 @@ def run_oracle(cfg: OracleConfig, ctx: DistContext | None = None, progress: bool
     precision = resolved["precision_resolved"]
     if ctx.is_main:
         out.mkdir(parents=True, exist_ok=True)
-        save_config(out, resolved | {"world_size": ctx.world_size})
+        save_run(out, cfg, key, world_size=ctx.world_size, localizer_sha256=resolved["localizer_sha256"],
+                 precision_resolved=precision)
     ctx.barrier()
     cache = FeatureCache(loc, ds, ctx.device, precision=precision)
     oracle = OraclePolicy(cfg.stop_iou, cfg.min_gain)

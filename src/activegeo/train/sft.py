@@ -17,7 +17,7 @@ and gradients are averaged over ranks; rank 0 saves.
 
 from __future__ import annotations
 
-import dataclasses
+import copy
 import os
 import shutil
 from dataclasses import dataclass
@@ -35,12 +35,14 @@ from activegeo.policy.policy import ActionPolicy, PolicyConfig, sft_loss
 from activegeo.rollout.policies import LearnedPolicy
 from activegeo.train.common import (
     DistContext,
+    check_run_key,
     init_distributed,
     is_finished,
     load_training_state,
     optimizer_step,
     publish_checkpoint,
-    save_config,
+    run_key,
+    save_run,
     save_training_state,
     start_or_resume,
     training_loop,
@@ -51,6 +53,7 @@ from activegeo.train.oracle import (
     localizer_identity,
     select_episodes,
 )
+from activegeo.utils.config import input_path, output_path
 from activegeo.utils.errors import UserError
 from activegeo.utils.io import atomic_write_json
 from activegeo.utils.precision import resolve_precision
@@ -63,23 +66,32 @@ METRICS_FILE = "metrics.json"
 class SFTConfig:
     """Settings of one SFT run (saved as ``train_config.json``)."""
 
-    oracle: str
+    oracle: str = input_path()
     """Oracle trajectories folder (``activegeo train oracle``)."""
-    localizer: str
+    localizer: str = input_path()
     """The localizer run the oracle used (checked by weight hash)."""
-    data: str
+    data: str = input_path()
     """Dataset root; its ``val`` split selects the checkpoint."""
-    out: str
+    out: str = output_path()
+    """Run folder: checkpoints, ``best/``, logs, metrics."""
     epochs: int = 24
+    """Passes over the oracle decisions."""
     batch_size: int = 256
+    """Decisions per optimizer step and process."""
     lr: float = 1e-4
+    """Peak AdamW learning rate."""
     warmup: int = 50
     """Warm-up optimizer steps before the cosine decay."""
     weight_decay: float = 1e-4
+    """AdamW weight decay."""
     grad_clip: float = 1.0
+    """Gradient-norm clip."""
     hidden: int = 256
+    """Width of the policy's hidden layers."""
     history_dim: int = 64
+    """Width of the observation-history embedding."""
     layers: int = 2
+    """Hidden layers of each policy head."""
     use_history: bool = True
     """False = the "without observation-history embedding" ablation."""
     stop_balance: bool = False
@@ -87,28 +99,32 @@ class SFTConfig:
     classes weigh the same (ours; off = SPEC §8).  When the oracle rarely continues, the
     plain BCE's stop head is above 0.5 in every state and SFT never takes a second view."""
     val_prompt: str = "P+B+L"
+    """Prompt of the closed-loop val selection."""
     val_max_episodes: int | None = None
     """Bound the val episodes (whole scenes in a seeded order)."""
     eval_batch: int = 256
+    """Episodes stepped together in the val evaluation."""
     seed: int = 0
+    """Seed of the initial weights and the epoch order."""
     precision: str = "auto"
     """The localizer's forward precision: fp32, bf16 or auto (bf16 where the hardware has fast bf16)."""
     resume: bool = False
+    """Continue from the run's latest checkpoint."""
 
 
-SCHEDULES: dict[str, dict] = {
-    "tiny": {"epochs": 3, "batch_size": 32, "lr": 3e-3, "warmup": 2, "hidden": 32, "history_dim": 8,
-             "val_max_episodes": 16},
-    "demo": {"epochs": 8, "batch_size": 128, "lr": 1e-3, "warmup": 20, "val_max_episodes": 300},
-    "paper": {"epochs": 24, "batch_size": 256, "lr": 1e-4, "warmup": 50},
+PRESETS: dict[str, SFTConfig] = {
+    "tiny": SFTConfig(epochs=3, batch_size=32, lr=3e-3, warmup=2, hidden=32, history_dim=8, val_max_episodes=16),
+    "demo": SFTConfig(epochs=8, batch_size=128, lr=1e-3, warmup=20, val_max_episodes=300),
+    "paper": SFTConfig(epochs=24, batch_size=256, lr=1e-4, warmup=50),
 }
-SCHEDULES["large"] = SCHEDULES["paper"]
+PRESETS["large"] = PRESETS["paper"]
 
 
-def schedule(preset: str) -> dict:
-    if preset not in SCHEDULES:
-        raise UserError(f"unknown schedule preset {preset!r} (choose from {sorted(SCHEDULES)})")
-    return dict(SCHEDULES[preset])
+def preset(name: str) -> SFTConfig:
+    """A copy of preset ``name``'s SFT settings."""
+    if name not in PRESETS:
+        raise UserError(f"unknown preset {name!r} (choose from {sorted(PRESETS)})")
+    return copy.deepcopy(PRESETS[name])
 
 
 # --- shared with GRPO --------------------------------------------------------------------
@@ -185,6 +201,8 @@ def train_sft(cfg: SFTConfig, ctx: DistContext | None = None, progress: bool = T
     """Train (or resume) one SFT run; returns the run folder."""
     ctx = ctx or init_distributed()
     run = Path(cfg.out)
+    key = run_key(cfg)
+    check_run_key(run, key)
     found = start_or_resume(run, cfg.resume)
     if is_finished(found):
         return run  # finished earlier: nothing to do
@@ -214,10 +232,8 @@ def train_sft(cfg: SFTConfig, ctx: DistContext | None = None, progress: bool = T
     precision = resolve_precision(cfg.precision, ctx.device)
     if ctx.is_main:
         run.mkdir(parents=True, exist_ok=True)
-        save_config(run, dataclasses.asdict(cfg) | {"world_size": ctx.world_size,
-                                                    "policy": dataclasses.asdict(policy.cfg),
-                                                    "continue_weight": continue_weight,
-                                                    "precision_resolved": precision})
+        save_run(run, cfg, key, world_size=ctx.world_size, policy=policy.cfg, continue_weight=continue_weight,
+                 precision_resolved=precision)
     val = GeoDataset(cfg.data, "val")
     val_eps = select_episodes(val, cfg.val_max_episodes, cfg.seed)
     cache = FeatureCache(loc, val, ctx.device, precision=precision)
