@@ -93,3 +93,43 @@ def test_reproduce_agent_table_has_every_policy_on_both_splits(demo_dir):
     for lam in (0.0, 0.01, 0.1):
         cfg = json.loads((demo_dir / "runs" / f"grpo-lam{lam}" / "train_config.json").read_text())
         assert cfg["lam"] == lam
+
+
+def test_a_changed_setting_reruns_what_depends_on_it_instead_of_reusing_stale_results(
+        demo_dir, tmp_path, monkeypatch, capsys):
+    import dataclasses
+    import shutil
+
+    from activegeo.pipeline import run_demo
+    from activegeo.train import localizer
+
+    ws = tmp_path / "tiny"
+    shutil.copytree(demo_dir, ws)
+    before = json.loads((ws / "eval" / "test-PBL-fixed2" / "metrics.json").read_text())
+    tiny = localizer.PRESETS["tiny"]
+    monkeypatch.setitem(tiny, "multiview", dataclasses.replace(tiny["multiview"], lr=5e-3))
+    capsys.readouterr()
+    rows, _ = run_demo(ws, "tiny", progress=False)
+    out = capsys.readouterr().out
+    assert "localizer multiview (multiview): settings changed (lr 0.0005 -> 0.005)" in out
+    assert "localizer base (single): already done" in out  # untouched by the change
+    after = json.loads((ws / "eval" / "test-PBL-fixed2" / "metrics.json").read_text())
+    assert after["miou"] != before["miou"]  # the new number, not the stale one
+    assert next(r for r in rows if r["label"] == "fixed 2 views")["miou"] == after["miou"]
+    assert json.loads((ws / "runs" / "multiview" / "train_config.json").read_text())["lr"] == 5e-3
+    stale = list((ws / "stale" / "eval").glob("test-PBL-fixed2-*"))
+    assert len(stale) == 1 and json.loads((stale[0] / "metrics.json").read_text())["miou"] == before["miou"]
+    run_demo(ws, "tiny", progress=False)  # and now the new results are reused
+    assert all("already done" in line for line in capsys.readouterr().out.splitlines() if line.startswith("["))
+
+
+def test_a_trainer_refuses_to_continue_a_run_made_with_other_settings(demo_dir, tmp_path, capsys):
+    import shutil
+
+    run = tmp_path / "base"
+    shutil.copytree(demo_dir / "runs" / "base", run)
+    code = main(["train", "localizer", "--data", str(demo_dir / "data"), "--out", str(run), "--preset", "tiny",
+                 "--lr", "0.002", "--resume", "--no-progress"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1
+    assert "other settings (lr 0.001 -> 0.002)" in err[0]

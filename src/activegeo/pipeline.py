@@ -248,15 +248,15 @@ class Workspace:
             if split not in self._datasets:
                 self._datasets[split] = GeoDataset(self.data, split)
             ds = self._datasets[split]
-            key = (encoders, split)
+            cache_key = (encoders, split)
             device = next(loc.parameters()).device
             precision = resolve_precision("auto", device)
-            if key not in self._caches:
-                self._caches[key] = FeatureCache(loc, ds, device, precision=precision)
+            if cache_key not in self._caches:
+                self._caches[cache_key] = FeatureCache(loc, ds, device, precision=precision)
             pol = policy if policy in BUILTIN else str(self.run_path(policy))
             engine_policy, desc = make_policy(pol, loc, tok, self.data, k, self.seed, prompt)
             t0 = time.time()
-            metrics, records = evaluate(loc, tok, ds, engine_policy, prompt, cache=self._caches[key],
+            metrics, records = evaluate(loc, tok, ds, engine_policy, prompt, cache=self._caches[cache_key],
                                         max_episodes=limit, precision=precision)
             config = {"split": split, "prompt": prompt, "localizer": str(self.run_path(localizer)),
                       "data": str(self.data), "seed": self.seed, "max_episodes": limit,

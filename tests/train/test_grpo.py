@@ -67,8 +67,10 @@ def test_rollouts_are_seeded_per_episode_and_batch_holds_every_decision(tiny_dat
     alone = rollout(loc, cache, eset, [2], policy, 6, seed=0, iteration=5)
     assert [r.views for r in together[12:]] == [r.views for r in alone]
     assert len({tuple(r.views) for r in together}) > 1  # sampling, not greedy
-    other = rollout(loc, cache, eset, [2], policy, 6, seed=0, iteration=6)
-    assert [r.views for r in other] != [r.views for r in alone] or len({tuple(r.views) for r in alone}) == 1
+    assert [r.views for r in rollout(loc, cache, eset, [0, 1, 2], policy, 6, seed=0, iteration=5)] == [
+        r.views for r in together]  # the same iteration samples the same trajectories
+    other = rollout(loc, cache, eset, [0, 1, 2], policy, 6, seed=0, iteration=6)
+    assert [r.views for r in other] != [r.views for r in together]  # another iteration, other samples
     cfg = RewardConfig(lam=0.05)
     batch = decision_batch(together, 6, cfg, None, "cpu")
     n = sum(len(r.decisions) for r in together)

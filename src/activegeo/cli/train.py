@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import importlib
 from collections.abc import Callable
 from pathlib import Path
 
@@ -75,91 +76,31 @@ def _train(run: Callable, report: Callable) -> int:
     return 0
 
 
-def _add_encoder(sub) -> None:
-    from activegeo.train.encoder import PRESETS, EncoderTrainConfig
-
-    p = sub.add_parser(
-        "encoder", help="train the view-robust image encoder (ours; frozen in the localizer)",
-        description="Symmetric cell InfoNCE on SynthGeo's exact correspondences: the target's cell in "
-        "two drone views and on the satellite are positives, every other cell of the batch a negative. "
-        "Use the run with: train localizer --model image_backbone=dual --model reid_encoder=RUN.")
+def _add_trainer(sub, name: str, module: str, config: str, train: str, report: Callable, **texts) -> None:
+    """``train NAME``: one flag per field of ``module.config`` over ``module.PRESETS``;
+    runs ``module.train(cfg)`` and prints ``report(cfg, result)``."""
+    mod = importlib.import_module(module)
+    cls = getattr(mod, config)
+    p = sub.add_parser(name, **texts)
     _add_common(p)
-    add_config_flags(p, EncoderTrainConfig, PRESETS.values())
-    p.set_defaults(func=_run_encoder)
+    add_config_flags(p, cls, mod.PRESETS.values())
+
+    def run(args: argparse.Namespace) -> int:
+        cfg = dataclasses.replace(mod.preset(args.preset), **given_settings(args, cls))
+        return _train(lambda: getattr(mod, train)(cfg, progress=not args.no_progress),
+                      lambda result: report(cfg, result))
+
+    p.set_defaults(func=run)
 
 
-def _run_encoder(args: argparse.Namespace) -> int:
-    from activegeo.train.encoder import EncoderTrainConfig, preset, train_encoder
-
-    cfg = dataclasses.replace(preset(args.preset), **given_settings(args, EncoderTrainConfig))
-    return _train(lambda: train_encoder(cfg, progress=not args.no_progress), lambda run: print(f"encoder run: {run}"))
-
-
-def _add_oracle(sub) -> None:
-    from activegeo.train.oracle import PRESETS, OracleConfig
-
-    p = sub.add_parser(
-        "oracle", help="greedy-oracle trajectories (SFT data) with a frozen localizer",
-        description="Run the greedy oracle (SPEC §7) over the episodes of a split and save its "
-        "decisions. Resumable: a rerun continues at the first unfinished chunk; a finished folder is a no-op.")
-    _add_common(p)
-    add_config_flags(p, OracleConfig, PRESETS.values())
-    p.set_defaults(func=_run_oracle)
-
-
-def _run_oracle(args: argparse.Namespace) -> int:
-    from activegeo.train.oracle import OracleConfig, preset, run_oracle
-
-    cfg = dataclasses.replace(preset(args.preset), **given_settings(args, OracleConfig))
-
-    def report(s: dict) -> None:
-        print(f"oracle: {s['episodes']} episodes, {s['decisions']} decisions; improved share "
-              f"{s['improved_share']:.4f}; avg views {s['avg_views']:.3f}; mIoU {s['initial_miou']:.4f} -> "
-              f"{s['final_miou']:.4f}; trajectories in {cfg.out}")
-
-    return _train(lambda: run_oracle(cfg, progress=not args.no_progress), report)
-
-
-def _add_sft(sub) -> None:
-    from activegeo.train.sft import PRESETS, SFTConfig
-
-    p = sub.add_parser(
-        "sft", help="supervised policy training on oracle decisions",
-        description="L_SFT = BCE(stop) + masked CE(view); keeps the epoch with the best closed-loop "
-        "val mIoU (ties: fewer views) in OUT/best.")
-    _add_common(p)
-    add_config_flags(p, SFTConfig, PRESETS.values())
-    p.set_defaults(func=_run_sft)
-
-
-def _run_sft(args: argparse.Namespace) -> int:
-    from activegeo.train.sft import SFTConfig, preset, train_sft
-
-    cfg = dataclasses.replace(preset(args.preset), **given_settings(args, SFTConfig))
-    return _train(lambda: train_sft(cfg, progress=not args.no_progress), lambda run: _print_selection("sft", run))
-
-
-def _add_grpo(sub) -> None:
-    from activegeo.train.grpo import PRESETS, GRPOConfig
-
-    p = sub.add_parser(
-        "grpo", help="cost-aware GRPO refinement of an SFT policy",
-        description="Groups of sampled trajectories per initial episode, gain-cost rewards, pooled group "
-        "standardization, clipped surrogate + k3 KL to the SFT policy (SPEC §9). OUT/best holds the best "
-        "val mIoU among checkpoints with no more val views than the SFT policy.")
-    _add_common(p)
-    add_config_flags(p, GRPOConfig, PRESETS.values())
-    p.set_defaults(func=_run_grpo)
-
-
-def _run_grpo(args: argparse.Namespace) -> int:
-    from activegeo.train.grpo import GRPOConfig, preset, train_grpo
-
-    cfg = dataclasses.replace(preset(args.preset), **given_settings(args, GRPOConfig))
-    return _train(lambda: train_grpo(cfg, progress=not args.no_progress), lambda run: _print_selection("grpo", run))
+def _report_oracle(cfg, s: dict) -> None:
+    print(f"oracle: {s['episodes']} episodes, {s['decisions']} decisions; improved share "
+          f"{s['improved_share']:.4f}; avg views {s['avg_views']:.3f}; mIoU {s['initial_miou']:.4f} -> "
+          f"{s['final_miou']:.4f}; trajectories in {cfg.out}")
 
 
 def _print_selection(name: str, run) -> None:
+    """The selected checkpoint of an SFT or GRPO run."""
     m = read_json(Path(run) / "metrics.json")
     print(f"{name} run: {run}; selected step {m['selected_step']}: val mIoU {m['miou']:.4f}, "
           f"avg views {m['avg_views']:.3f} (policy in {Path(run) / 'best'})")
@@ -168,8 +109,27 @@ def _print_selection(name: str, run) -> None:
 def register(subparsers) -> None:
     p = subparsers.add_parser("train", help="train a localizer or the action policy")
     sub = p.add_subparsers(dest="train_command", required=True)
-    _add_encoder(sub)
+    _add_trainer(
+        sub, "encoder", "activegeo.train.encoder", "EncoderTrainConfig", "train_encoder",
+        lambda cfg, run: print(f"encoder run: {run}"),
+        help="train the view-robust image encoder (ours; frozen in the localizer)",
+        description="Symmetric cell InfoNCE on SynthGeo's exact correspondences: the target's cell in "
+        "two drone views and on the satellite are positives, every other cell of the batch a negative. "
+        "Use the run with: train localizer --model image_backbone=dual --model reid_encoder=RUN.")
     _add_localizer(sub)
-    _add_oracle(sub)
-    _add_sft(sub)
-    _add_grpo(sub)
+    _add_trainer(
+        sub, "oracle", "activegeo.train.oracle", "OracleConfig", "run_oracle", _report_oracle,
+        help="greedy-oracle trajectories (SFT data) with a frozen localizer",
+        description="Run the greedy oracle (SPEC §7) over the episodes of a split and save its decisions. "
+        "Resumable: a rerun continues at the first unfinished chunk; a finished folder is a no-op.")
+    _add_trainer(
+        sub, "sft", "activegeo.train.sft", "SFTConfig", "train_sft", lambda cfg, run: _print_selection("sft", run),
+        help="supervised policy training on oracle decisions",
+        description="L_SFT = BCE(stop) + masked CE(view); keeps the epoch with the best closed-loop "
+        "val mIoU (ties: fewer views) in OUT/best.")
+    _add_trainer(
+        sub, "grpo", "activegeo.train.grpo", "GRPOConfig", "train_grpo", lambda cfg, run: _print_selection("grpo", run),
+        help="cost-aware GRPO refinement of an SFT policy",
+        description="Groups of sampled trajectories per initial episode, gain-cost rewards, pooled group "
+        "standardization, clipped surrogate + k3 KL to the SFT policy (SPEC §9). OUT/best holds the best "
+        "val mIoU among checkpoints with no more val views than the SFT policy.")

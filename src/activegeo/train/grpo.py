@@ -90,7 +90,6 @@ class GRPOConfig:
     epochs: int = 2
     """Passes over the initial train episodes."""
     lr: float = 1e-5
-    """Peak AdamW learning rate."""
     beta: float = 0.02
     """Weight of the k3 KL to the SFT policy."""
     clip: float = 0.2
@@ -104,25 +103,18 @@ class GRPOConfig:
     prompt: str = "random"
     """Rollout prompt: ``random`` subset per episode (as the oracle) or one spec."""
     warmup: int = 0
-    """Warm-up optimizer steps before the cosine decay."""
     weight_decay: float = 0.0
-    """AdamW weight decay."""
     grad_clip: float = 1.0
-    """Gradient-norm clip."""
     val_every: int = 10
     """Iterations between checkpoints + closed-loop val evaluations."""
     val_prompt: str = "P+B+L"
-    """Prompt of the closed-loop val selection."""
     val_max_episodes: int | None = None
-    """Bound the val episodes (whole scenes in a seeded order)."""
     eval_batch: int = 256
-    """Episodes stepped together in the val evaluation."""
     seed: int = 0
     """Seed of the episode order and every rollout generator."""
     precision: str = "auto"
     """The localizer's forward precision: fp32, bf16 or auto (bf16 where the hardware has fast bf16)."""
     resume: bool = False
-    """Continue from the run's latest checkpoint."""
 
 
 # demo lr 1e-3 (not the paper's 1e-5): so that the update passes move ratios past the clip

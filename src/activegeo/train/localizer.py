@@ -75,13 +75,9 @@ class LocalizerTrainConfig:
     batch_size: int = 32
     """Samples (trajectories in stage multiview) per step and process."""
     lr: float = 5e-4
-    """Peak AdamW learning rate."""
     warmup: int = 100
-    """Linear warm-up steps before the cosine decay."""
     weight_decay: float = 1e-4
-    """AdamW weight decay."""
     grad_clip: float = 1.0
-    """Gradient-norm clip."""
     checkpoint_every: int = 250
     """Steps between checkpoints (the last step is always one)."""
     log_every: int = 25
@@ -126,7 +122,6 @@ class LocalizerTrainConfig:
     pretrained_lr_mult: float = 0.1
     """lr multiplier of pretrained backbones fine-tuned with ``--model freeze_pretrained=false``."""
     resume: bool = False
-    """Continue from the run's latest checkpoint."""
 
 
 # the re-identification auxiliary's answer: the target's cell in a view that shows this much of it

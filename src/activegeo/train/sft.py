@@ -79,13 +79,9 @@ class SFTConfig:
     batch_size: int = 256
     """Decisions per optimizer step and process."""
     lr: float = 1e-4
-    """Peak AdamW learning rate."""
     warmup: int = 50
-    """Warm-up optimizer steps before the cosine decay."""
     weight_decay: float = 1e-4
-    """AdamW weight decay."""
     grad_clip: float = 1.0
-    """Gradient-norm clip."""
     hidden: int = 256
     """Width of the policy's hidden layers."""
     history_dim: int = 64
@@ -99,17 +95,13 @@ class SFTConfig:
     classes weigh the same (ours; off = SPEC §8).  When the oracle rarely continues, the
     plain BCE's stop head is above 0.5 in every state and SFT never takes a second view."""
     val_prompt: str = "P+B+L"
-    """Prompt of the closed-loop val selection."""
     val_max_episodes: int | None = None
-    """Bound the val episodes (whole scenes in a seeded order)."""
     eval_batch: int = 256
-    """Episodes stepped together in the val evaluation."""
     seed: int = 0
     """Seed of the initial weights and the epoch order."""
     precision: str = "auto"
     """The localizer's forward precision: fp32, bf16 or auto (bf16 where the hardware has fast bf16)."""
     resume: bool = False
-    """Continue from the run's latest checkpoint."""
 
 
 PRESETS: dict[str, SFTConfig] = {

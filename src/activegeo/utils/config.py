@@ -22,6 +22,17 @@ from typing import Any
 INPUT = {"path": "input"}
 OUTPUT = {"path": "output"}
 NOT_KEYED = {"resume"}
+SHARED_DOCS = {
+    "lr": "Peak AdamW learning rate.",
+    "warmup": "Linear warm-up optimizer steps before the cosine decay.",
+    "weight_decay": "AdamW weight decay.",
+    "grad_clip": "Gradient-norm clip.",
+    "resume": "Continue from the run's latest checkpoint.",
+    "val_prompt": "Prompt of the closed-loop val selection.",
+    "val_max_episodes": "Bound the val episodes (whole scenes in a seeded order).",
+    "eval_batch": "Episodes stepped together in the val evaluation.",
+}
+"""The help of fields that several settings dataclasses share, when the field has none."""
 """Fields that change how a run is carried out, never what it computes."""
 
 
@@ -41,8 +52,9 @@ def path_kind(f: dataclasses.Field) -> str | None:
 
 @cache
 def field_docs(cls: type) -> dict[str, str]:
-    """{field name: its docstring, folded to one line} of a dataclass and its bases."""
-    docs: dict[str, str] = {}
+    """{field name: its docstring, folded to one line} of a dataclass and its bases
+    (:data:`SHARED_DOCS` for a shared field without one)."""
+    docs: dict[str, str] = {f.name: SHARED_DOCS[f.name] for f in dataclasses.fields(cls) if f.name in SHARED_DOCS}
     for klass in reversed(cls.__mro__):
         if not dataclasses.is_dataclass(klass):
             continue
