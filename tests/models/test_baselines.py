@@ -15,7 +15,7 @@ from activegeo.models.baselines import (
     gaussian_click_map,
     kmeans_anchors,
 )
-from activegeo.models.localizer import top_box
+from activegeo.models.blocks import top_box
 from activegeo.models.prompt_encoder import PromptBatch
 from activegeo.utils.errors import UserError
 

@@ -2,7 +2,7 @@ import copy
 
 import torch
 
-from activegeo.models.localizer import masked_mean, top_box
+from activegeo.models.blocks import masked_mean, top_box
 
 from .helpers import random_prompt, tiny_localizer
 

@@ -11,7 +11,7 @@ import torch
 import torch.nn.functional as F
 
 from activegeo.geometry.boxes import cxcywh_to_xyxy, giou, iou
-from activegeo.models.localizer import top_box
+from activegeo.models.blocks import top_box
 from activegeo.models.matcher import HungarianMatcher, as_target_list
 
 DETR_WEIGHTS = {"ce": 1.0, "l1": 5.0, "giou": 2.0}

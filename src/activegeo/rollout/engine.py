@@ -30,7 +30,7 @@ from typing import NamedTuple, Protocol
 import torch
 
 from activegeo.geometry import boxes as bx
-from activegeo.models.localizer import top_box
+from activegeo.models.blocks import top_box
 from activegeo.utils.precision import autocast, to_fp32
 
 MAX_OBSERVATIONS = 7

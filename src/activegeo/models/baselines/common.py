@@ -12,7 +12,7 @@ from torch import nn
 
 from activegeo.geometry.boxes import pairwise_iou
 from activegeo.models.backbones import SmallCNN
-from activegeo.models.localizer import top_box, weights_sha256
+from activegeo.models.blocks import top_box, weights_sha256
 from activegeo.models.prompt_encoder import PromptBatch
 from activegeo.utils.errors import UserError
 

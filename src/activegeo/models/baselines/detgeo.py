@@ -13,7 +13,7 @@ from activegeo.models.baselines.common import (
     detgeo_click_map,
     tokens_to_map,
 )
-from activegeo.models.localizer import select_rows
+from activegeo.models.blocks import select_rows
 
 
 class DetGeoStyle(AnchorBaseline):

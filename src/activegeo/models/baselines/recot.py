@@ -10,7 +10,7 @@ from torch import nn
 from activegeo.geometry.boxes import cxcywh_to_xyxy, giou
 from activegeo.models.backbones import SmallCNN
 from activegeo.models.baselines.common import RECOT_WEIGHTS, SingleViewBaseline
-from activegeo.models.localizer import CrossBlock, select_rows
+from activegeo.models.blocks import CrossBlock, select_rows
 from activegeo.models.prompt_encoder import fourier_features
 
 

@@ -13,7 +13,7 @@ from activegeo.models.baselines.common import (
     gaussian_click_map,
     tokens_to_map,
 )
-from activegeo.models.localizer import CrossBlock, select_rows
+from activegeo.models.blocks import CrossBlock, select_rows
 
 
 class _UncertaintyRefine(nn.Module):
