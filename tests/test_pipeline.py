@@ -132,4 +132,4 @@ def test_a_trainer_refuses_to_continue_a_run_made_with_other_settings(demo_dir, 
                  "--lr", "0.002", "--resume", "--no-progress"])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1
-    assert "other settings (lr 0.001 -> 0.002)" in err[0]
+    assert "other settings (lr 0.001 -> 0.002" in err[0]

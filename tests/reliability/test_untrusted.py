@@ -69,8 +69,12 @@ def test_pickle_as_training_state_is_refused_on_resume(rel_localizer, tiny_datas
     publish_checkpoint(run, int(ckpt.name.split("-")[1]), done=False)  # unfinished: --resume loads the state
     marker = tmp_path / "pwned"
     torch.save({"step": 1, "optimizer": _Evil(marker)}, ckpt / "train_state.pt")  # torch's own zip format
-    assert main(["train", "localizer", "--preset", "tiny", "--data", str(tiny_dataset), "--out", str(run),
-                 "--steps", "4", "--resume", "--no-progress"]) == 2
+    saved = json.loads((run / "train_config.json").read_text())  # resume with the run's own settings
+    flags = [f"--{k.replace('_', '-')}={saved[k]}" for k in ("steps", "batch_size", "lr", "warmup",
+                                                             "checkpoint_every", "log_every")]
+    flags += [x for k, v in saved["model"].items() for x in ("--model", f"{k}={json.dumps(v)}")]
+    assert main(["train", "localizer", "--data", str(tiny_dataset), "--out", str(run), *flags,
+                 "--resume", "--no-progress"]) == 2
     line = _one_error_line(capsys)
     assert "train_state.pt: training state holds objects other than tensors; refused" in line
     assert not marker.exists()

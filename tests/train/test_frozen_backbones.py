@@ -10,13 +10,14 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from activegeo.models.checkpoint import load_localizer, save_localizer
-from activegeo.train.common import STATE_FILE, latest_checkpoint
-from activegeo.train.localizer import (
+from activegeo.models.checkpoint import (
+    latest_checkpoint,
+    load_localizer,
     load_trained_localizer,
-    preset,
-    train_localizer,
+    save_localizer,
 )
+from activegeo.train.common import STATE_FILE
+from activegeo.train.localizer import preset, train_localizer
 from activegeo.utils.errors import UserError
 
 transformers = pytest.importorskip("transformers")

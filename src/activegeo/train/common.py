@@ -203,6 +203,8 @@ def run_key(cfg) -> dict:
             continue
         if f.name == "precision":  # what the run computes in: auto resolves by the hardware
             value = resolve_precision(value, "cuda" if torch.cuda.is_available() else "cpu")
+        if f.name == "model" and value.get("reid_encoder"):  # a run the model is built from
+            value = {**value, "reid_encoder": input_identity(value["reid_encoder"])}
         settings[f.name] = input_identity(value) if path_kind(f) == "input" and value else value
     return settings_key(settings)
 
