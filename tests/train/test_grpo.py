@@ -1,6 +1,7 @@
 """GRPO on the tiny preset: a few iterations with finite logs and acting clipping,
 rollouts seeded per episode, the flat decision batch, the selection rule, two gloo processes."""
 
+import dataclasses
 import json
 import math
 import os
@@ -13,20 +14,18 @@ import pytest
 import torch
 
 from activegeo.data.dataset import GeoDataset
+from activegeo.models.checkpoint import latest_checkpoint, load_trained_localizer
 from activegeo.models.feature_cache import FeatureCache
+from activegeo.policy.checkpoint import load_trained_policy
 from activegeo.rollout.rewards import RewardConfig, episode_rewards
-from activegeo.train.common import latest_checkpoint
 from activegeo.train.grpo import (
-    GRPOConfig,
     decision_batch,
+    preset,
     rollout,
-    schedule,
     select_entry,
     train_grpo,
 )
-from activegeo.train.localizer import load_trained_localizer
 from activegeo.train.oracle import episode_set
-from activegeo.train.sft import load_trained_policy
 
 TORCHRUN = shutil.which("torchrun") or str(Path(sys.executable).with_name("torchrun"))
 LOGGED = ("charts/reward_mean", "charts/zero_var_groups", "losses/approx_kl", "charts/clipfrac", "charts/avg_views")
@@ -38,8 +37,7 @@ def _log(run):
 
 def test_a_few_iterations_log_finite_values_and_clipping_acts(tiny_dataset, tiny_localizer, sft_run, tmp_path):
     out = tmp_path / "grpo"
-    cfg = GRPOConfig(sft=str(sft_run), localizer=str(tiny_localizer), data=str(tiny_dataset), out=str(out),
-                     **{**schedule("tiny"), "lam_move": 1e-4})
+    cfg = dataclasses.replace(preset("tiny"), sft=str(sft_run), localizer=str(tiny_localizer), data=str(tiny_dataset), out=str(out), **{"lam_move": 1e-4})
     train_grpo(cfg, progress=False)
     rows = _log(out)
     assert [r["step"] for r in rows] == [1, 2, 3, 4]  # 8 episodes / 2 per batch
@@ -69,8 +67,10 @@ def test_rollouts_are_seeded_per_episode_and_batch_holds_every_decision(tiny_dat
     alone = rollout(loc, cache, eset, [2], policy, 6, seed=0, iteration=5)
     assert [r.views for r in together[12:]] == [r.views for r in alone]
     assert len({tuple(r.views) for r in together}) > 1  # sampling, not greedy
-    other = rollout(loc, cache, eset, [2], policy, 6, seed=0, iteration=6)
-    assert [r.views for r in other] != [r.views for r in alone] or len({tuple(r.views) for r in alone}) == 1
+    assert [r.views for r in rollout(loc, cache, eset, [0, 1, 2], policy, 6, seed=0, iteration=5)] == [
+        r.views for r in together]  # the same iteration samples the same trajectories
+    other = rollout(loc, cache, eset, [0, 1, 2], policy, 6, seed=0, iteration=6)
+    assert [r.views for r in other] != [r.views for r in together]  # another iteration, other samples
     cfg = RewardConfig(lam=0.05)
     batch = decision_batch(together, 6, cfg, None, "cpu")
     n = sum(len(r.decisions) for r in together)
@@ -98,6 +98,6 @@ def test_two_process_gloo_run(tiny_dataset, tiny_localizer, sft_run, tmp_path, m
         capture_output=True, text=True, timeout=240, env={**os.environ, "OMP_NUM_THREADS": "1"})
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert latest_checkpoint(out)[1] == {"step": 2, "dir": "ckpt-0000002", "done": True}
-    assert json.loads((out / "train_config.json").read_text())["world_size"] == 2
+    assert json.loads((out / "run.json").read_text())["world_size"] == 2
     rows = _log(out)
     assert len(rows) == 2 and all(math.isfinite(r["charts/reward_mean"]) for r in rows)

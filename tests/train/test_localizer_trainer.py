@@ -1,5 +1,6 @@
 """The localizer trainer on the tiny preset: loss falls, resume is exact, DDP runs."""
 
+import dataclasses
 import json
 import os
 import shutil
@@ -11,15 +12,15 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+import activegeo.train.common as common
 import activegeo.train.localizer as trainer
-from activegeo.train.common import latest_checkpoint
-from activegeo.train.localizer import LocalizerTrainConfig, schedule, train_localizer
+from activegeo.models.checkpoint import latest_checkpoint
+from activegeo.train.localizer import preset, train_localizer
 from activegeo.utils.errors import UserError
 
 
 def _cfg(data, out, stage="single", **kw):
-    return LocalizerTrainConfig(data=str(data), out=str(out), stage=stage,
-                                **{**schedule("tiny", stage), **kw})
+    return dataclasses.replace(preset("tiny", stage), data=str(data), out=str(out), stage=stage, **{**kw})
 
 
 def _weights(run):
@@ -45,14 +46,15 @@ def test_single_view_loss_falls_and_checkpoint_is_published(base_run):
     folder, info = latest_checkpoint(base_run)
     assert info["done"] and info["step"] == 60
     cfg = json.loads((base_run / "train_config.json").read_text())
-    assert cfg["stage"] == "single" and cfg["model_resolved"]["d"] == 32
+    facts = json.loads((base_run / "run.json").read_text())
+    assert cfg["stage"] == "single" and facts["model_resolved"]["d"] == 32
 
 
 def test_resume_after_interruption_gives_the_same_weights(tiny_dataset, tmp_path, monkeypatch):
     full = tmp_path / "full"
     train_localizer(_cfg(tiny_dataset, full, steps=20, checkpoint_every=10), progress=False)
 
-    real_check = trainer.check_finite
+    real_check = common.check_finite
 
     def crash_at_13(loss, step, run):
         if step == 13:
@@ -60,11 +62,11 @@ def test_resume_after_interruption_gives_the_same_weights(tiny_dataset, tmp_path
         real_check(loss, step, run)
 
     part = tmp_path / "part"
-    monkeypatch.setattr(trainer, "check_finite", crash_at_13)
+    monkeypatch.setattr(common, "check_finite", crash_at_13)
     with pytest.raises(UserError, match="simulated crash"):
         train_localizer(_cfg(tiny_dataset, part, steps=20, checkpoint_every=10), progress=False)
     assert latest_checkpoint(part)[1]["step"] == 10
-    monkeypatch.setattr(trainer, "check_finite", real_check)
+    monkeypatch.setattr(common, "check_finite", real_check)
     with pytest.raises(UserError, match="pass --resume"):
         train_localizer(_cfg(tiny_dataset, part, steps=20, checkpoint_every=10), progress=False)
     train_localizer(_cfg(tiny_dataset, part, steps=20, checkpoint_every=10, resume=True), progress=False)
@@ -133,5 +135,4 @@ def test_two_process_gloo_run(tiny_dataset, tmp_path, master_port):
         capture_output=True, text=True, timeout=240, env=env)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert latest_checkpoint(out)[1] == {"step": 4, "dir": "ckpt-0000004", "done": True}
-    cfg = json.loads((out / "train_config.json").read_text())
-    assert cfg["world_size"] == 2
+    assert json.loads((out / "run.json").read_text())["world_size"] == 2

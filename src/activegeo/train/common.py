@@ -14,6 +14,7 @@ import os
 import pickle
 import random
 import shutil
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -21,13 +22,26 @@ from typing import Any
 import numpy as np
 import torch
 import torch.distributed as dist
+from tqdm import tqdm
 
+from activegeo.data.layout import dataset_fingerprint
+from activegeo.models.checkpoint import (
+    CONFIG,
+    CONFIG_FILE,
+    LATEST_FILE,
+    checkpoint_dir,
+    latest_checkpoint,
+    model_dir,
+)
+from activegeo.policy.checkpoint import BEST_DIR
+from activegeo.utils.config import NOT_KEYED, describe_difference, jsonable, path_kind, settings_key
 from activegeo.utils.errors import UserError
-from activegeo.utils.io import atomic_path, atomic_write_json, read_json
+from activegeo.utils.io import atomic_path, atomic_write_json, read_json, sha256_file
+from activegeo.utils.precision import resolve_precision
 
 STATE_FILE = "train_state.pt"
-CONFIG_FILE = "train_config.json"
-LATEST_FILE = "latest.json"
+RUN_FILE = "run.json"
+TRAJECTORIES = "trajectories.safetensors"
 
 
 @dataclass
@@ -57,13 +71,26 @@ class DistContext:
         if self.distributed:
             dist.barrier()
 
-    def wrap(self, module: torch.nn.Module) -> torch.nn.Module:
-        """DDP-wrap a trainable module when distributed; the plain module otherwise."""
-        if not self.distributed:
-            return module
-        ids = [self.device.index] if self.device.type == "cuda" else None
-        # stage-specific modules (e.g. Attn_mv in stage single) get no gradient
-        return torch.nn.parallel.DistributedDataParallel(module, device_ids=ids, find_unused_parameters=True)
+    def average_gradients(self, params: list[torch.nn.Parameter]) -> None:
+        """All-reduce the mean gradient over ranks in one flat buffer (no-op single-process).
+
+        The one gradient sync of every trainer: it works for any method of a module (GRPO
+        re-scores through ``ActionPolicy.evaluate``, not ``forward``).  A parameter without a
+        gradient on every rank (e.g. Attn_mv in stage single) keeps ``grad = None``, so
+        AdamW skips it exactly as in a single process.
+        """
+        if not self.distributed or not params:
+            return
+        grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in params]
+        used = torch.tensor([p.grad is not None for p in params], dtype=grads[0].dtype, device=grads[0].device)
+        flat = torch.cat([g.reshape(-1) for g in grads] + [used])
+        dist.all_reduce(flat)
+        flat[: -len(params)] /= self.world_size
+        offset = 0
+        for p, n_used in zip(params, flat[-len(params):].tolist(), strict=True):
+            n = p.numel()
+            p.grad = flat[offset:offset + n].view_as(p).clone() if n_used > 0 else None
+            offset += n
 
 
 def init_distributed(device: str = "auto") -> DistContext:
@@ -83,10 +110,6 @@ def init_distributed(device: str = "auto") -> DistContext:
 def shutdown_distributed() -> None:
     if dist.is_initialized():
         dist.destroy_process_group()
-
-
-def unwrap(module: torch.nn.Module) -> torch.nn.Module:
-    return module.module if hasattr(module, "module") else module
 
 
 def warmup_cosine(optimizer: torch.optim.Optimizer, warmup: int, total: int, min_ratio: float = 0.05):
@@ -150,18 +173,64 @@ def load_training_state(ckpt_dir: Path, optimizer, scheduler) -> tuple[int, dict
     return int(payload["step"]), payload["extra"]
 
 
-def save_config(run_dir: Path, config: Any) -> None:
-    """The resolved config as JSON beside every checkpoint and result."""
-    obj = dataclasses.asdict(config) if dataclasses.is_dataclass(config) else dict(config)
-    atomic_write_json(Path(run_dir) / CONFIG_FILE, _jsonable(obj))
+# --- run keys ------------------------------------------------------------------------------
+class StaleRun(UserError):
+    """A run folder made with other settings than the ones asked for."""
 
 
-def load_config(run_dir: Path) -> dict:
-    return read_json(Path(run_dir) / CONFIG_FILE)
+def input_identity(path: str | Path) -> str:
+    """What a run reads at ``path``, by content: the sha256 of the weights a run serves (its
+    ``best`` policy, else its newest checkpoint), of an oracle run's trajectories, or the
+    fingerprint of a dataset."""
+    path = Path(path)
+    if (path / BEST_DIR / CONFIG).is_file():
+        return str(read_json(path / BEST_DIR / CONFIG)["weights_sha256"])
+    if (path / LATEST_FILE).is_file():
+        return str(read_json(model_dir(path) / CONFIG)["weights_sha256"])
+    if (path / TRAJECTORIES).is_file():
+        return sha256_file(path / TRAJECTORIES)
+    return dataset_fingerprint(path)
 
 
-def checkpoint_dir(run_dir: Path, step: int) -> Path:
-    return Path(run_dir) / f"ckpt-{step:07d}"
+def run_key(cfg) -> dict:
+    """``{"key", "settings"}`` of a run: its settings dataclass without the output folder and
+    the fields of :data:`~activegeo.utils.config.NOT_KEYED`, every input path replaced by
+    :func:`input_identity` of what it holds."""
+    settings = {}
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if f.name in NOT_KEYED or path_kind(f) == "output":
+            continue
+        if f.name == "precision":  # what the run computes in: auto resolves by the hardware
+            value = resolve_precision(value, "cuda" if torch.cuda.is_available() else "cpu")
+        if f.name == "model" and value.get("reid_encoder"):  # a run the model is built from
+            value = {**value, "reid_encoder": input_identity(value["reid_encoder"])}
+        settings[f.name] = input_identity(value) if path_kind(f) == "input" and value else value
+    return settings_key(settings)
+
+
+def check_run_key(run_dir: Path, key: dict) -> None:
+    """Refuse to continue a run folder made with other settings (one line naming the first
+    difference); an empty or absent folder is fine."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir() or not any(run_dir.iterdir()):
+        return
+    path = run_dir / RUN_FILE
+    stored = read_json(path) if path.is_file() else None
+    if stored is None or stored.get("key") != key["key"]:
+        why = describe_difference(stored.get("settings") if stored else None, key["settings"])
+        raise StaleRun(f"run folder was made with other settings ({why}); pick another --out", run_dir)
+
+
+def save_run(run_dir: Path, cfg, key: dict, **facts) -> None:
+    """``train_config.json`` (the settings dataclass as it is) and ``run.json`` (its key plus
+    ``facts`` the run resolved, e.g. ``world_size`` or the built model's settings)."""
+    atomic_write_json(Path(run_dir) / CONFIG_FILE, jsonable(cfg))
+    atomic_write_json(Path(run_dir) / RUN_FILE, jsonable({**key, **facts}))
+
+
+
+
 
 
 def publish_checkpoint(run_dir: Path, step: int, done: bool = False) -> None:
@@ -178,34 +247,8 @@ def publish_checkpoint(run_dir: Path, step: int, done: bool = False) -> None:
             shutil.rmtree(old, ignore_errors=True)
 
 
-def latest_checkpoint(run_dir: Path) -> tuple[Path, dict] | None:
-    """(folder, pointer) of the newest published checkpoint of a run, or None."""
-    pointer = Path(run_dir) / LATEST_FILE
-    if not pointer.is_file():
-        return None
-    info = read_json(pointer)
-    folder = Path(run_dir) / str(info.get("dir", ""))
-    if not folder.is_dir() or folder.parent != Path(run_dir):
-        raise UserError(f"points at a missing checkpoint folder {info.get('dir')!r}", pointer)
-    return folder, info
 
 
-def model_dir(run_dir: Path) -> Path:
-    """The weights folder of a finished (or the newest) checkpoint of a run."""
-    found = latest_checkpoint(run_dir)
-    if found is None:
-        raise UserError("not a training run (no latest.json)", run_dir)
-    return found[0]
-
-
-def _jsonable(obj):
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, Path):
-        return str(obj)
-    return obj
 
 
 def check_finite(loss: torch.Tensor, step: int, run_dir: Path) -> None:
@@ -213,6 +256,47 @@ def check_finite(loss: torch.Tensor, step: int, run_dir: Path) -> None:
     if not torch.isfinite(loss).all():
         raise UserError(f"loss became {loss.item()} at step {step}; training stopped, "
                         f"the last good checkpoint is kept", run_dir)
+
+
+def start_or_resume(run_dir: Path, resume: bool) -> tuple[Path, dict] | None:
+    """(folder, pointer) of the checkpoint to resume from, None to start fresh; a run folder
+    that already holds a checkpoint is never overwritten without ``resume``."""
+    found = latest_checkpoint(run_dir) if Path(run_dir).is_dir() else None
+    if found is not None and not resume:
+        raise UserError("run folder already holds a checkpoint; pass --resume or pick another --out", run_dir)
+    return found
+
+
+def is_finished(found: tuple[Path, dict] | None) -> bool:
+    """Whether :func:`start_or_resume`'s checkpoint is a run's final one."""
+    return found is not None and bool(found[1].get("done"))
+
+
+def optimizer_step(loss: torch.Tensor, params: list[torch.nn.Parameter], opt, sched, grad_clip: float,
+                   ctx: DistContext, step: int, run_dir: Path) -> torch.Tensor:
+    """The one update of every trainer: finite check, backward, gradient mean over ranks,
+    clipping, optimizer and scheduler step.  Returns the gradient norm before clipping."""
+    check_finite(loss, step, run_dir)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    ctx.average_gradients(params)
+    grad_norm = torch.nn.utils.clip_grad_norm_(params, grad_clip)
+    opt.step()
+    sched.step()
+    return grad_norm
+
+
+@contextmanager
+def training_loop(run_dir: Path, ctx: DistContext, start: int, total: int, desc: str, progress: bool):
+    """``with training_loop(...) as (steps, logger)``: the progress bar over ``start..total``
+    (rank 0 only) and the scalar logger of a run, closed on the way out."""
+    logger = ScalarLogger(run_dir, enabled=ctx.is_main)
+    bar = tqdm(range(start, total), initial=start, total=total, desc=desc,
+               disable=not (progress and ctx.is_main), dynamic_ncols=True)
+    try:
+        yield bar, logger
+    finally:
+        logger.close()
 
 
 class ScalarLogger:

@@ -12,6 +12,7 @@ Batches are a pure function of (seed, step, rank), so ``--resume`` continues exa
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import time
 from dataclasses import dataclass
@@ -19,26 +20,33 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
-from activegeo.data.dataset import GeoDataset, TargetViewDataset, to_tensor
-from activegeo.models.checkpoint import load_state_strict, read_checkpoint, save_checkpoint
+from activegeo.data.dataset import GeoDataset
+from activegeo.data.samples import TargetViewDataset, to_tensor
+from activegeo.models.checkpoint import (
+    checkpoint_dir,
+    load_state_strict,
+    model_dir,
+    read_checkpoint,
+    save_checkpoint,
+)
 from activegeo.models.reid import ReidBody, cell_infonce, point_cell
 from activegeo.train.common import (
     DistContext,
-    ScalarLogger,
-    check_finite,
-    checkpoint_dir,
+    check_run_key,
     init_distributed,
-    latest_checkpoint,
+    is_finished,
     load_training_state,
-    model_dir,
+    optimizer_step,
     publish_checkpoint,
-    save_config,
+    run_key,
+    save_run,
     save_training_state,
-    unwrap,
+    start_or_resume,
+    training_loop,
     warmup_cosine,
 )
+from activegeo.utils.config import input_path, output_path
 from activegeo.utils.errors import UserError
 from activegeo.utils.precision import autocast, resolve_precision
 from activegeo.utils.seeding import derive_seed, seed_everything
@@ -50,11 +58,12 @@ KIND = "reid-encoder"
 class EncoderTrainConfig:
     """Settings of one view-robust encoder run (saved as ``train_config.json``)."""
 
-    data: str
+    data: str = input_path()
     """Dataset root (SPEC §3 layout); trains on its ``train`` split."""
-    out: str
+    out: str = output_path()
     """Run folder: checkpoints, logs, resolved config."""
     steps: int = 2000
+    """Optimizer steps."""
     batch_size: int = 32
     """Scene / view-pair samples per step."""
     lr: float = 2e-3
@@ -68,28 +77,33 @@ class EncoderTrainConfig:
     dim: int = 64
     """Embedding width e."""
     widths: tuple[int, int, int] = (48, 96, 128)
+    """Channel widths of the encoder's three stages."""
     extra_blocks: int = 2
+    """Extra residual blocks after the last stage."""
     checkpoint_every: int = 250
+    """Steps between checkpoints (the last step is always one)."""
     log_every: int = 25
+    """Steps between logged scalars."""
     seed: int = 0
+    """Seed of the initial weights and the batches."""
     precision: str = "auto"
     """fp32, bf16 or auto (bf16 where the hardware has fast bf16 units)."""
     resume: bool = False
 
 
-SCHEDULES: dict[str, dict] = {
-    "tiny": {"steps": 20, "batch_size": 4, "warmup": 2, "checkpoint_every": 10, "log_every": 5,
-             "dim": 16, "widths": (8, 16, 16), "extra_blocks": 1},
-    "demo": {},
+_DEMO = EncoderTrainConfig()
+PRESETS: dict[str, EncoderTrainConfig] = {
+    "tiny": EncoderTrainConfig(steps=20, batch_size=4, warmup=2, checkpoint_every=10, log_every=5, dim=16,
+                               widths=(8, 16, 16), extra_blocks=1),
+    "demo": _DEMO, "paper": _DEMO, "large": _DEMO,
 }
-SCHEDULES["paper"] = SCHEDULES["large"] = SCHEDULES["demo"]
 
 
-def schedule(preset: str) -> dict:
-    """A preset's encoder settings."""
-    if preset not in SCHEDULES:
-        raise UserError(f"unknown schedule preset {preset!r} (choose from {sorted(SCHEDULES)})")
-    return dict(SCHEDULES[preset])
+def preset(name: str) -> EncoderTrainConfig:
+    """A copy of preset ``name``'s encoder settings."""
+    if name not in PRESETS:
+        raise UserError(f"unknown preset {name!r} (choose from {sorted(PRESETS)})")
+    return copy.deepcopy(PRESETS[name])
 
 
 @dataclass
@@ -169,11 +183,11 @@ def train_encoder(cfg: EncoderTrainConfig, ctx: DistContext | None = None, progr
     """Train (or resume) one encoder run; returns the run folder. Rank 0 saves."""
     ctx = ctx or init_distributed()
     run = Path(cfg.out)
-    found = latest_checkpoint(run) if run.is_dir() else None
-    if found is not None and found[1].get("done") and cfg.resume:
+    key = run_key(cfg)
+    check_run_key(run, key)
+    found = start_or_resume(run, cfg.resume)
+    if is_finished(found):
         return run
-    if found is not None and not cfg.resume:
-        raise UserError("run folder already holds a checkpoint; pass --resume or pick another --out", run)
     precision = resolve_precision(cfg.precision, ctx.device)
     seed_everything(cfg.seed + ctx.rank)
     pairs = CorrespondencePairs(TargetViewDataset(GeoDataset(cfg.data, "train")), cfg.min_visibility)
@@ -181,46 +195,37 @@ def train_encoder(cfg: EncoderTrainConfig, ctx: DistContext | None = None, progr
     if found is not None:
         load_reid_body(found[0], into=body)
     body = body.to(ctx.device).train()
-    model = ctx.wrap(body)
-    opt = torch.optim.AdamW(body.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    params = list(body.parameters())
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = warmup_cosine(opt, cfg.warmup, cfg.steps)
     start = load_training_state(found[0], opt, sched)[0] if found is not None else 0
     if ctx.is_main:
         run.mkdir(parents=True, exist_ok=True)
-        save_config(run, dataclasses.asdict(cfg) | {"world_size": ctx.world_size,
-                                                    "precision_resolved": precision})
-    logger = ScalarLogger(run, enabled=ctx.is_main)
-    bar = tqdm(range(start, cfg.steps), initial=start, total=cfg.steps,
-               disable=not (progress and ctx.is_main), desc="train encoder", dynamic_ncols=True)
+        save_run(run, cfg, key, world_size=ctx.world_size, precision_resolved=precision)
     t0 = time.time()
-    for step in bar:
-        b = pairs.batch(cfg.batch_size, cfg.seed, step, ctx.rank)
-        b = dataclasses.replace(b, views_a=b.views_a.to(ctx.device), views_b=b.views_b.to(ctx.device),
-                                sats=b.sats.to(ctx.device), cells=b.cells.to(ctx.device))
-        with autocast(precision, ctx.device):
-            terms = correspondence_loss(model, b, cfg.tau)
-        check_finite(terms["loss"], step, run)
-        opt.zero_grad(set_to_none=True)
-        terms["loss"].backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(body.parameters(), cfg.grad_clip)
-        opt.step()
-        sched.step()
-        if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps:
-            scalars = {f"losses/{k}": ctx.all_reduce_mean(v.detach()).item() for k, v in terms.items()}
-            scalars |= {"charts/lr": sched.get_last_lr()[0], "charts/grad_norm": float(grad_norm),
-                        "charts/steps_per_s": (step + 1 - start) / max(1e-9, time.time() - t0)}
-            logger.log(step + 1, scalars)
-            bar.set_postfix(loss=f"{scalars['losses/loss']:.3f}")
-        if (step + 1) % cfg.checkpoint_every == 0 or step + 1 == cfg.steps:
-            if ctx.is_main:
-                folder = checkpoint_dir(run, step + 1)
-                save_reid_body(folder, unwrap(model), extra={"step": step + 1})
-                save_training_state(folder, step + 1, opt, sched)
-                publish_checkpoint(run, step + 1, done=step + 1 == cfg.steps)
-            ctx.barrier()
+    with training_loop(run, ctx, start, cfg.steps, "train encoder", progress) as (bar, logger):
+        for step in bar:
+            b = pairs.batch(cfg.batch_size, cfg.seed, step, ctx.rank)
+            b = dataclasses.replace(b, views_a=b.views_a.to(ctx.device), views_b=b.views_b.to(ctx.device),
+                                    sats=b.sats.to(ctx.device), cells=b.cells.to(ctx.device))
+            with autocast(precision, ctx.device):
+                terms = correspondence_loss(body, b, cfg.tau)
+            grad_norm = optimizer_step(terms["loss"], params, opt, sched, cfg.grad_clip, ctx, step, run)
+            if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps:
+                scalars = {f"losses/{k}": ctx.all_reduce_mean(v.detach()).item() for k, v in terms.items()}
+                scalars |= {"charts/lr": sched.get_last_lr()[0], "charts/grad_norm": float(grad_norm),
+                            "charts/steps_per_s": (step + 1 - start) / max(1e-9, time.time() - t0)}
+                logger.log(step + 1, scalars)
+                bar.set_postfix(loss=f"{scalars['losses/loss']:.3f}")
+            if (step + 1) % cfg.checkpoint_every == 0 or step + 1 == cfg.steps:
+                if ctx.is_main:
+                    folder = checkpoint_dir(run, step + 1)
+                    save_reid_body(folder, body, extra={"step": step + 1})
+                    save_training_state(folder, step + 1, opt, sched)
+                    publish_checkpoint(run, step + 1, done=step + 1 == cfg.steps)
+                ctx.barrier()
     if start >= cfg.steps and ctx.is_main:
         publish_checkpoint(run, start, done=True)
-    logger.close()
     ctx.barrier()
     return run
 

@@ -25,42 +25,43 @@ SFT policy's (measured on the same val episodes before training), the best val m
 
 from __future__ import annotations
 
-import dataclasses
+import copy
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from activegeo.data.dataset import GeoDataset
+from activegeo.models.checkpoint import checkpoint_dir, load_trained_localizer
 from activegeo.models.feature_cache import FeatureCache
+from activegeo.policy.checkpoint import load_trained_policy
 from activegeo.policy.policy import ActionPolicy
 from activegeo.rollout.engine import Decision, EpisodeRecord, StepContext, run_episodes
 from activegeo.rollout.rewards import RewardConfig, episode_rewards, returns_to_go
 from activegeo.train.common import (
     DistContext,
-    ScalarLogger,
-    check_finite,
-    checkpoint_dir,
+    check_run_key,
     init_distributed,
+    is_finished,
     load_training_state,
+    optimizer_step,
     publish_checkpoint,
-    save_config,
+    run_key,
+    save_run,
     save_training_state,
+    start_or_resume,
+    training_loop,
     warmup_cosine,
 )
 from activegeo.train.grpo_math import group_standardize, grpo_loss, zero_variance_share
-from activegeo.train.localizer import load_trained_localizer
 from activegeo.train.oracle import EpisodeSet, episode_set, select_episodes
 from activegeo.train.sft import (
-    average_gradients,
     best_entry,
-    check_fresh_or_resume,
     closed_loop,
-    load_trained_policy,
     record_selection,
 )
+from activegeo.utils.config import input_path, output_path
 from activegeo.utils.errors import UserError
 from activegeo.utils.precision import resolve_precision
 from activegeo.utils.seeding import derive_seed, seed_everything
@@ -70,11 +71,14 @@ from activegeo.utils.seeding import derive_seed, seed_everything
 class GRPOConfig:
     """Settings of one GRPO run (saved as ``train_config.json``)."""
 
-    sft: str
+    sft: str = input_path()
     """SFT run folder: the initial and the frozen reference policy (its ``best``)."""
-    localizer: str
-    data: str
-    out: str
+    localizer: str = input_path()
+    """Multi-view localizer run (frozen)."""
+    data: str = input_path()
+    """Dataset root: train episodes for rollouts, val for the selection."""
+    out: str = output_path()
+    """Run folder: checkpoints, ``best/``, logs, metrics."""
     lam: float = 0.01
     """Flat cost per extra view (paper: 0.01)."""
     lam_move: float = 0.0
@@ -84,10 +88,12 @@ class GRPOConfig:
     group: int = 32
     """Trajectories sampled per initial episode (G)."""
     epochs: int = 2
+    """Passes over the initial train episodes."""
     lr: float = 1e-5
     beta: float = 0.02
     """Weight of the k3 KL to the SFT policy."""
     clip: float = 0.2
+    """Ratio clip epsilon of the surrogate."""
     update_passes: int = 4
     """Gradient steps on each rollout batch (so the ratio moves and clipping acts)."""
     episodes_per_batch: int = 8
@@ -105,28 +111,28 @@ class GRPOConfig:
     val_max_episodes: int | None = None
     eval_batch: int = 256
     seed: int = 0
+    """Seed of the episode order and every rollout generator."""
     precision: str = "auto"
     """The localizer's forward precision: fp32, bf16 or auto (bf16 where the hardware has fast bf16)."""
     resume: bool = False
 
 
-SCHEDULES: dict[str, dict] = {
-    "tiny": {"epochs": 1, "group": 4, "episodes_per_batch": 2, "max_episodes": 8, "lr": 3e-3,
-             "val_every": 2, "val_max_episodes": 8},
-    # lr 1e-3: at 1e-4 the 4 passes on a rollout batch never moved a ratio past the clip
-    # (clip fraction 0.000 in every demo run); at 1e-3 it is 0.013-0.020 and the greedy val
-    # result is the same
-    "demo": {"epochs": 2, "group": 32, "episodes_per_batch": 8, "max_episodes": 240, "lr": 1e-3,
-             "val_every": 10, "val_max_episodes": 300},
-    "paper": {"epochs": 2, "group": 32, "episodes_per_batch": 8, "lr": 1e-5, "val_every": 50},
+# demo lr 1e-3 (not the paper's 1e-5): so that the update passes move ratios past the clip
+PRESETS: dict[str, GRPOConfig] = {
+    "tiny": GRPOConfig(epochs=1, group=4, episodes_per_batch=2, max_episodes=8, lr=3e-3, val_every=2,
+                       val_max_episodes=8),
+    "demo": GRPOConfig(epochs=2, group=32, episodes_per_batch=8, max_episodes=240, lr=1e-3, val_every=10,
+                       val_max_episodes=300),
+    "paper": GRPOConfig(epochs=2, group=32, episodes_per_batch=8, lr=1e-5, val_every=50),
 }
-SCHEDULES["large"] = SCHEDULES["paper"]
+PRESETS["large"] = PRESETS["paper"]
 
 
-def schedule(preset: str) -> dict:
-    if preset not in SCHEDULES:
-        raise UserError(f"unknown schedule preset {preset!r} (choose from {sorted(SCHEDULES)})")
-    return dict(SCHEDULES[preset])
+def preset(name: str) -> GRPOConfig:
+    """A copy of preset ``name``'s GRPO settings."""
+    if name not in PRESETS:
+        raise UserError(f"unknown preset {name!r} (choose from {sorted(PRESETS)})")
+    return copy.deepcopy(PRESETS[name])
 
 
 class GroupSampler:
@@ -202,13 +208,7 @@ def update(policy: ActionPolicy, ref: ActionPolicy, batch: dict, cfg: GRPOConfig
     for p in range(cfg.update_passes):
         loss, logs = grpo_loss(policy.evaluate(s, o, a, actions=act).log_prob, logp_old, logp_ref, adv,
                                cfg.clip, cfg.beta)
-        check_finite(loss, step + p, run)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        average_gradients(params, ctx)
-        torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
-        opt.step()
-        sched.step()
+        optimizer_step(loss, params, opt, sched, cfg.grad_clip, ctx, step + p, run)
         passes.append(logs | {"loss": float(loss.detach())})
     later = passes[1:] or passes
     return {"losses/loss": float(np.mean([p["loss"] for p in passes])),
@@ -238,8 +238,10 @@ def train_grpo(cfg: GRPOConfig, ctx: DistContext | None = None, progress: bool =
     """Train (or resume) one GRPO run; returns the run folder."""
     ctx = ctx or init_distributed()
     run = Path(cfg.out)
-    found = check_fresh_or_resume(run, cfg.resume)
-    if found is not None and found[1].get("done"):
+    key = run_key(cfg)
+    check_run_key(run, key)
+    found = start_or_resume(run, cfg.resume)
+    if is_finished(found):
         return run
     loc, tok, _ = load_trained_localizer(cfg.localizer, device=ctx.device)
     ref, _ = load_trained_policy(cfg.sft, device=ctx.device)
@@ -281,33 +283,31 @@ def train_grpo(cfg: GRPOConfig, ctx: DistContext | None = None, progress: bool =
                               precision)
     if ctx.is_main:
         run.mkdir(parents=True, exist_ok=True)
-        save_config(run, dataclasses.asdict(cfg) | {"world_size": ctx.world_size, "sft_val": sft_val,
-                                                    "policy": dataclasses.asdict(policy.cfg),
-                                                    "precision_resolved": precision})
+        save_run(run, cfg, key, world_size=ctx.world_size, sft_val=sft_val, policy=policy.cfg,
+                 precision_resolved=precision)
     cache = FeatureCache(loc, train, ctx.device, precision=precision)
-    logger = ScalarLogger(run, enabled=ctx.is_main)
-    bar = tqdm(range(start, total), initial=start, total=total, desc="train grpo",
-               disable=not (progress and ctx.is_main), dynamic_ncols=True)
-    for it in bar:
-        rows = _iteration_rows(len(eset.specs), cfg.episodes_per_batch, cfg.seed, it, iters_per_epoch, ctx)
-        records = rollout(loc, cache, eset, rows, policy, cfg.group, cfg.seed, it, precision)
-        batch = decision_batch(records, cfg.group, rewards, angles, ctx.device)
-        scalars = update(policy, ref, batch, cfg, opt, sched, params, ctx, run, it * cfg.update_passes)
-        scalars |= {"charts/reward_mean": float(batch["traj_return"].mean()),
-                    "charts/zero_var_groups": zero_variance_share(batch["returns"], batch["group"]),
-                    "charts/avg_views": float(batch["traj_views"].mean()),
-                    "charts/lr": sched.get_last_lr()[0]}
-        scalars = {k: float(ctx.all_reduce_mean(torch.tensor(v, dtype=torch.float64))) for k, v in scalars.items()}
-        bar.set_postfix(reward=f"{scalars['charts/reward_mean']:.3f}", views=f"{scalars['charts/avg_views']:.2f}")
-        if (it + 1) % cfg.val_every == 0 or it + 1 == total:
-            metrics = closed_loop(loc, tok, val, val_eps, policy, cfg.val_prompt, val_cache, ctx, cfg.eval_batch,
-                                  precision)
-            history.append({"step": it + 1, **metrics})
-            scalars |= {"val/miou": metrics["miou"], "val/avg_views": metrics["avg_views"],
-                        "val/acc50": metrics["acc50"]}
-            _save(run, policy, opt, sched, history, sft_val, cfg, it + 1, total, ctx)
-        logger.log(it + 1, scalars)
-    logger.close()
+    with training_loop(run, ctx, start, total, "train grpo", progress) as (bar, logger):
+        for it in bar:
+            rows = _iteration_rows(len(eset.specs), cfg.episodes_per_batch, cfg.seed, it, iters_per_epoch, ctx)
+            records = rollout(loc, cache, eset, rows, policy, cfg.group, cfg.seed, it, precision)
+            batch = decision_batch(records, cfg.group, rewards, angles, ctx.device)
+            scalars = update(policy, ref, batch, cfg, opt, sched, params, ctx, run, it * cfg.update_passes)
+            scalars |= {"charts/reward_mean": float(batch["traj_return"].mean()),
+                        "charts/zero_var_groups": zero_variance_share(batch["returns"], batch["group"]),
+                        "charts/avg_views": float(batch["traj_views"].mean()),
+                        "charts/lr": sched.get_last_lr()[0]}
+            scalars = {k: float(ctx.all_reduce_mean(torch.tensor(v, dtype=torch.float64)))
+                       for k, v in scalars.items()}
+            bar.set_postfix(reward=f"{scalars['charts/reward_mean']:.3f}",
+                            views=f"{scalars['charts/avg_views']:.2f}")
+            if (it + 1) % cfg.val_every == 0 or it + 1 == total:
+                metrics = closed_loop(loc, tok, val, val_eps, policy, cfg.val_prompt, val_cache, ctx,
+                                      cfg.eval_batch, precision)
+                history.append({"step": it + 1, **metrics})
+                scalars |= {"val/miou": metrics["miou"], "val/avg_views": metrics["avg_views"],
+                            "val/acc50": metrics["acc50"]}
+                _save(run, policy, opt, sched, history, sft_val, cfg, it + 1, total, ctx)
+            logger.log(it + 1, scalars)
     return run
 
 

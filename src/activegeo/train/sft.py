@@ -17,7 +17,7 @@ and gradients are averaged over ranks; rank 0 saves.
 
 from __future__ import annotations
 
-import dataclasses
+import copy
 import os
 import shutil
 from dataclasses import dataclass
@@ -25,40 +25,40 @@ from pathlib import Path
 
 import torch
 import torch.distributed as dist
-from tqdm import tqdm
 
 from activegeo.data.dataset import Episode, GeoDataset
 from activegeo.eval.run import evaluate
+from activegeo.models.checkpoint import checkpoint_dir, load_trained_localizer
 from activegeo.models.feature_cache import FeatureCache
+from activegeo.policy.checkpoint import BEST_DIR
 from activegeo.policy.policy import ActionPolicy, PolicyConfig, sft_loss
 from activegeo.rollout.policies import LearnedPolicy
 from activegeo.train.common import (
-    CONFIG_FILE,
     DistContext,
-    ScalarLogger,
-    check_finite,
-    checkpoint_dir,
+    check_run_key,
     init_distributed,
-    latest_checkpoint,
+    is_finished,
     load_training_state,
-    model_dir,
+    optimizer_step,
     publish_checkpoint,
-    save_config,
+    run_key,
+    save_run,
     save_training_state,
+    start_or_resume,
+    training_loop,
     warmup_cosine,
 )
-from activegeo.train.localizer import load_trained_localizer
 from activegeo.train.oracle import (
     load_trajectories,
     localizer_identity,
     select_episodes,
 )
+from activegeo.utils.config import input_path, output_path
 from activegeo.utils.errors import UserError
-from activegeo.utils.io import atomic_write_json, read_json
+from activegeo.utils.io import atomic_write_json
 from activegeo.utils.precision import resolve_precision
 from activegeo.utils.seeding import derive_seed, seed_everything
 
-BEST_DIR = "best"
 METRICS_FILE = "metrics.json"
 
 
@@ -66,23 +66,28 @@ METRICS_FILE = "metrics.json"
 class SFTConfig:
     """Settings of one SFT run (saved as ``train_config.json``)."""
 
-    oracle: str
+    oracle: str = input_path()
     """Oracle trajectories folder (``activegeo train oracle``)."""
-    localizer: str
+    localizer: str = input_path()
     """The localizer run the oracle used (checked by weight hash)."""
-    data: str
+    data: str = input_path()
     """Dataset root; its ``val`` split selects the checkpoint."""
-    out: str
+    out: str = output_path()
+    """Run folder: checkpoints, ``best/``, logs, metrics."""
     epochs: int = 24
+    """Passes over the oracle decisions."""
     batch_size: int = 256
+    """Decisions per optimizer step and process."""
     lr: float = 1e-4
     warmup: int = 50
-    """Warm-up optimizer steps before the cosine decay."""
     weight_decay: float = 1e-4
     grad_clip: float = 1.0
     hidden: int = 256
+    """Width of the policy's hidden layers."""
     history_dim: int = 64
+    """Width of the observation-history embedding."""
     layers: int = 2
+    """Hidden layers of each policy head."""
     use_history: bool = True
     """False = the "without observation-history embedding" ablation."""
     stop_balance: bool = False
@@ -91,45 +96,30 @@ class SFTConfig:
     plain BCE's stop head is above 0.5 in every state and SFT never takes a second view."""
     val_prompt: str = "P+B+L"
     val_max_episodes: int | None = None
-    """Bound the val episodes (whole scenes in a seeded order)."""
     eval_batch: int = 256
     seed: int = 0
+    """Seed of the initial weights and the epoch order."""
     precision: str = "auto"
     """The localizer's forward precision: fp32, bf16 or auto (bf16 where the hardware has fast bf16)."""
     resume: bool = False
 
 
-SCHEDULES: dict[str, dict] = {
-    "tiny": {"epochs": 3, "batch_size": 32, "lr": 3e-3, "warmup": 2, "hidden": 32, "history_dim": 8,
-             "val_max_episodes": 16},
-    "demo": {"epochs": 8, "batch_size": 128, "lr": 1e-3, "warmup": 20, "val_max_episodes": 300},
-    "paper": {"epochs": 24, "batch_size": 256, "lr": 1e-4, "warmup": 50},
+PRESETS: dict[str, SFTConfig] = {
+    "tiny": SFTConfig(epochs=3, batch_size=32, lr=3e-3, warmup=2, hidden=32, history_dim=8, val_max_episodes=16),
+    "demo": SFTConfig(epochs=8, batch_size=128, lr=1e-3, warmup=20, val_max_episodes=300),
+    "paper": SFTConfig(epochs=24, batch_size=256, lr=1e-4, warmup=50),
 }
-SCHEDULES["large"] = SCHEDULES["paper"]
+PRESETS["large"] = PRESETS["paper"]
 
 
-def schedule(preset: str) -> dict:
-    if preset not in SCHEDULES:
-        raise UserError(f"unknown schedule preset {preset!r} (choose from {sorted(SCHEDULES)})")
-    return dict(SCHEDULES[preset])
+def preset(name: str) -> SFTConfig:
+    """A copy of preset ``name``'s SFT settings."""
+    if name not in PRESETS:
+        raise UserError(f"unknown preset {name!r} (choose from {sorted(PRESETS)})")
+    return copy.deepcopy(PRESETS[name])
 
 
 # --- shared with GRPO --------------------------------------------------------------------
-def average_gradients(params: list[torch.nn.Parameter], ctx: DistContext) -> None:
-    """All-reduce the mean gradient over ranks in one flat buffer (no-op single-process)."""
-    if not ctx.distributed:
-        return
-    grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in params]
-    flat = torch.cat([g.reshape(-1) for g in grads])
-    dist.all_reduce(flat)
-    flat /= ctx.world_size
-    offset = 0
-    for p in params:
-        n = p.numel()
-        p.grad = flat[offset:offset + n].view_as(p).clone()
-        offset += n
-
-
 def closed_loop(loc, tok, ds: GeoDataset, episodes: list[Episode], policy: ActionPolicy, prompt: str,
                 cache: FeatureCache, ctx: DistContext, batch_size: int = 256, precision: str = "fp32") -> dict:
     """Greedy ``policy`` through :func:`activegeo.eval.run.evaluate` on ``episodes`` ->
@@ -155,24 +145,6 @@ def closed_loop(loc, tok, ds: GeoDataset, episodes: list[Episode], policy: Actio
 def best_entry(history: list[dict]) -> dict:
     """SFT's rule: the highest val mIoU; ties (to 1e-9) go to fewer views, then the earlier."""
     return max(history, key=lambda h: (round(h["miou"], 9), -h["avg_views"], -h["step"]))
-
-
-def load_trained_policy(run: str | Path, device="cpu") -> tuple[ActionPolicy, dict]:
-    """(selected policy in eval mode, the run's train config) of an SFT or GRPO run: the
-    ``best`` folder, or the newest checkpoint when there is none yet."""
-    run = Path(run)
-    folder = run / BEST_DIR if (run / BEST_DIR).is_dir() else model_dir(run)
-    policy = ActionPolicy.load(folder, device=device).eval()
-    cfg = read_json(run / CONFIG_FILE) if (run / CONFIG_FILE).is_file() else {}
-    return policy, cfg
-
-
-def check_fresh_or_resume(run: Path, resume: bool) -> tuple[Path, dict] | None:
-    """The checkpoint to resume from (None = start fresh); refuse to overwrite a run."""
-    found = latest_checkpoint(run) if run.is_dir() else None
-    if found is not None and not resume:
-        raise UserError("run folder already holds a checkpoint; pass --resume or pick another --out", run)
-    return found
 
 
 def record_selection(run: Path, policy: ActionPolicy, history: list[dict], best: dict, name: str,
@@ -221,8 +193,10 @@ def train_sft(cfg: SFTConfig, ctx: DistContext | None = None, progress: bool = T
     """Train (or resume) one SFT run; returns the run folder."""
     ctx = ctx or init_distributed()
     run = Path(cfg.out)
-    found = check_fresh_or_resume(run, cfg.resume)
-    if found is not None and found[1].get("done"):
+    key = run_key(cfg)
+    check_run_key(run, key)
+    found = start_or_resume(run, cfg.resume)
+    if is_finished(found):
         return run  # finished earlier: nothing to do
     data = load_trajectories(cfg.oracle)
     if data.meta.get("localizer_sha256") != localizer_identity(cfg.localizer):
@@ -250,46 +224,35 @@ def train_sft(cfg: SFTConfig, ctx: DistContext | None = None, progress: bool = T
     precision = resolve_precision(cfg.precision, ctx.device)
     if ctx.is_main:
         run.mkdir(parents=True, exist_ok=True)
-        save_config(run, dataclasses.asdict(cfg) | {"world_size": ctx.world_size,
-                                                    "policy": dataclasses.asdict(policy.cfg),
-                                                    "continue_weight": continue_weight,
-                                                    "precision_resolved": precision})
+        save_run(run, cfg, key, world_size=ctx.world_size, policy=policy.cfg, continue_weight=continue_weight,
+                 precision_resolved=precision)
     val = GeoDataset(cfg.data, "val")
     val_eps = select_episodes(val, cfg.val_max_episodes, cfg.seed)
     cache = FeatureCache(loc, val, ctx.device, precision=precision)
-    logger = ScalarLogger(run, enabled=ctx.is_main)
-    bar = tqdm(range(start, cfg.epochs), initial=start, total=cfg.epochs, desc="train sft",
-               disable=not (progress and ctx.is_main), dynamic_ncols=True)
     policy.train()
-    for epoch in bar:
-        rows = _epoch_rows(data.num_decisions, cfg.seed, epoch, ctx)
-        sums = torch.zeros(3, dtype=torch.float64)
-        for b, lo in enumerate(range(0, len(rows), cfg.batch_size)):
-            idx = rows[lo:lo + cfg.batch_size]
-            loss, terms = sft_loss(policy, t["state"][idx], t["observed"][idx], t["available"][idx], t["action"][idx],
-                                   continue_weight)
-            check_finite(loss, epoch * steps_per_epoch + b, run)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            average_gradients(params, ctx)
-            torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
-            opt.step()
-            sched.step()
-            sums += torch.tensor([float(loss.detach()), terms["bce"], terms["ce"]], dtype=torch.float64)
-        sums = ctx.all_reduce_mean(sums / steps_per_epoch)
-        metrics = closed_loop(loc, tok, val, val_eps, policy, cfg.val_prompt, cache, ctx, cfg.eval_batch,
-                              precision)
-        history.append({"step": epoch + 1, **metrics})
-        logger.log(epoch + 1, {"losses/loss": sums[0], "losses/stop_bce": sums[1], "losses/view_ce": sums[2],
-                               "val/miou": metrics["miou"], "val/avg_views": metrics["avg_views"],
-                               "val/acc50": metrics["acc50"], "charts/lr": sched.get_last_lr()[0]})
-        bar.set_postfix(loss=f"{float(sums[0]):.3f}", val_miou=f"{metrics['miou']:.3f}")
-        if ctx.is_main:
-            record_selection(run, policy, history, best_entry(history), "sft", cfg.val_prompt)
-            folder = checkpoint_dir(run, epoch + 1)
-            policy.save(folder, extra={"epoch": epoch + 1, "val": metrics})
-            save_training_state(folder, epoch + 1, opt, sched, extra={"history": history})
-            publish_checkpoint(run, epoch + 1, done=epoch + 1 == cfg.epochs)
-        ctx.barrier()
-    logger.close()
+    with training_loop(run, ctx, start, cfg.epochs, "train sft", progress) as (bar, logger):
+        for epoch in bar:
+            rows = _epoch_rows(data.num_decisions, cfg.seed, epoch, ctx)
+            sums = torch.zeros(3, dtype=torch.float64)
+            for b, lo in enumerate(range(0, len(rows), cfg.batch_size)):
+                idx = rows[lo:lo + cfg.batch_size]
+                loss, terms = sft_loss(policy, t["state"][idx], t["observed"][idx], t["available"][idx],
+                                       t["action"][idx], continue_weight)
+                optimizer_step(loss, params, opt, sched, cfg.grad_clip, ctx, epoch * steps_per_epoch + b, run)
+                sums += torch.tensor([float(loss.detach()), terms["bce"], terms["ce"]], dtype=torch.float64)
+            sums = ctx.all_reduce_mean(sums / steps_per_epoch)
+            metrics = closed_loop(loc, tok, val, val_eps, policy, cfg.val_prompt, cache, ctx, cfg.eval_batch,
+                                  precision)
+            history.append({"step": epoch + 1, **metrics})
+            logger.log(epoch + 1, {"losses/loss": sums[0], "losses/stop_bce": sums[1], "losses/view_ce": sums[2],
+                                   "val/miou": metrics["miou"], "val/avg_views": metrics["avg_views"],
+                                   "val/acc50": metrics["acc50"], "charts/lr": sched.get_last_lr()[0]})
+            bar.set_postfix(loss=f"{float(sums[0]):.3f}", val_miou=f"{metrics['miou']:.3f}")
+            if ctx.is_main:
+                record_selection(run, policy, history, best_entry(history), "sft", cfg.val_prompt)
+                folder = checkpoint_dir(run, epoch + 1)
+                policy.save(folder, extra={"epoch": epoch + 1, "val": metrics})
+                save_training_state(folder, epoch + 1, opt, sched, extra={"history": history})
+                publish_checkpoint(run, epoch + 1, done=epoch + 1 == cfg.epochs)
+            ctx.barrier()
     return run
