@@ -62,7 +62,7 @@ class EncoderTrainConfig:
     """Dataset root (SPEC §3 layout); trains on its ``train`` split."""
     out: str = output_path()
     """Run folder: checkpoints, logs, resolved config."""
-    steps: int = 2000
+    steps: int = 1500
     """Optimizer steps."""
     batch_size: int = 32
     """Scene / view-pair samples per step."""
