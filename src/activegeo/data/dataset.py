@@ -353,6 +353,11 @@ class GeoDataset:
         self._known(scene)
         return self._uav_wh.get(scene)
 
+    def satellite_size(self, scene: str) -> tuple[int, int] | None:
+        """(W, H) of the scene's satellite image (None if unknown)."""
+        self._known(scene)
+        return self._sat_wh.get(scene)
+
     def __repr__(self) -> str:
         return (f"GeoDataset({str(self.root)!r}, {self.split!r}: {len(self.scenes)} scenes, "
                 f"{len(self.targets)} targets, {len(self.episodes)} episodes, M={self.num_views})")

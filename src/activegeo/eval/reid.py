@@ -43,8 +43,8 @@ def probe_pairs(ds, n: int, seed: int = 0, min_visibility: float = 0.5) -> list[
             candidates.append((t, views))
     if not candidates:
         return []
-    uav_px = int(ds.load_view(candidates[0][0].scene, int(candidates[0][1][0])).shape[1])
-    sat_px = int(ds.load_satellite(candidates[0][0].scene).shape[1])
+    uav_px = ds.uav_size(candidates[0][0].scene)[0]
+    sat_px = ds.satellite_size(candidates[0][0].scene)[0]
     gv = (-(-uav_px // 8),) * 2
     gs = (-(-sat_px // 8),) * 2
     pairs = []

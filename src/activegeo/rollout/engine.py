@@ -271,17 +271,15 @@ class EpisodeBatch:
         selectable = self.available[rows] & ~self.observed[rows]
         if not selectable[go, actions[go] - 1].all():
             raise ValueError("policy chose an observed or unavailable viewpoint")
+        # one device->host copy per field for the whole batch, not one per row
+        states = self.state[rows].detach().cpu()
+        observed, available = self.observed[rows].cpu(), self.available[rows].cpu()
+        steps, acts = self.n_obs[rows].tolist(), actions.tolist()
+        log_probs = [None] * len(acts) if decision.log_prob is None else decision.log_prob.tolist()
         for j, r in enumerate(rows.tolist()):
-            lp = None if decision.log_prob is None else float(decision.log_prob[j])
             self.records[r].decisions.append(
-                DecisionRecord(
-                    step=int(self.n_obs[r]),
-                    state=self.state[r].detach().cpu().clone(),
-                    observed=self.observed[r].cpu().clone(),
-                    available=self.available[r].cpu().clone(),
-                    action=int(actions[j]),
-                    log_prob=lp,
-                )
+                DecisionRecord(step=steps[j], state=states[j].clone(), observed=observed[j].clone(),
+                               available=available[j].clone(), action=acts[j], log_prob=log_probs[j])
             )
         stops = rows[~go]
         self.live[stops] = False
