@@ -7,8 +7,10 @@ For each episode the initial view is decoded, then every unseen available view i
 in turn (the greedy oracle's lookahead, through the evaluation's engine and episode subset) and its IoU recorded.  A
 localizer that ignores new views moves no box, and then no view policy, oracle included,
 has anything to win.  Prints the mean step-1 IoU, the mean over candidates, the mean of the
-best candidate (one oracle step), how much one view moves the IoU, and the shares of
-episodes where the best view gains more than the oracle's threshold (0.015) and than 0.10.
+best candidate (one oracle step), how much one view moves the IoU, the shares of episodes
+where the best view gains more than the oracle's threshold (0.015) and than 0.10, and the
+mean gain of one more view by how much of the target it shows (a localizer that fuses
+views gains where the target is visible and loses nothing where it is not).
 """
 
 from __future__ import annotations
@@ -32,11 +34,13 @@ class LookaheadRecorder:
     def __init__(self):
         self.first: list[np.ndarray] = []
         self.candidates: list[np.ndarray] = []
+        self.episodes: list = []
 
     def decide(self, ctx):
         rows, M = len(ctx.step), ctx.observed.shape[1]
         views = torch.arange(1, M + 1, device=ctx.observed.device).expand(rows, M)
         self.first.append(ctx.privileged.ious.cpu().numpy())
+        self.episodes += ctx.episodes
         self.candidates.append(ctx.privileged.lookahead(views, ctx.available & ~ctx.observed).cpu().numpy())
         return torch.full((rows,), STOP, dtype=torch.long)
 
@@ -54,7 +58,8 @@ def main() -> None:
 
     loc, tok, _ = load_trained_localizer(args.localizer)
     recorder = LookaheadRecorder()
-    evaluate(loc, tok, GeoDataset(args.data, args.split), recorder, args.prompt, max_episodes=args.episodes)
+    ds = GeoDataset(args.data, args.split)
+    evaluate(loc, tok, ds, recorder, args.prompt, max_episodes=args.episodes)
     u1 = np.concatenate(recorder.first)
     cand = np.concatenate(recorder.candidates)
     gain = cand - u1[:, None]
@@ -66,6 +71,13 @@ def main() -> None:
     print(f"  |IoU change| per candidate: mean {moved.mean():.4f}, share < 0.005 {np.mean(moved < 0.005):.3f}")
     print(f"  episodes whose best view gains > 0.015: {np.mean(best_gain > 0.015):.3f}, "
           f"> 0.10: {np.mean(best_gain > 0.10):.3f}")
+    # (episodes, M) share of the target each candidate view shows
+    vis = np.stack([ds.target(e.scene, e.target).visibility for e in recorder.episodes])
+    for label, sel in (("visibility >= 0.5", vis >= 0.5), ("0 < visibility < 0.5", (vis > 0) & (vis < 0.5)),
+                       ("target not visible", vis <= 0)):
+        g = gain[sel & ~np.isnan(gain)]
+        print(f"  one more view, {label}: {len(g)} candidates, mean gain {g.mean():+.4f}, "
+              f"up > 0.015 {np.mean(g > 0.015):.3f}, down < -0.015 {np.mean(g < -0.015):.3f}")
 
 
 if __name__ == "__main__":
