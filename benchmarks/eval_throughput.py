@@ -16,14 +16,12 @@ import argparse
 import time
 
 import torch
+from bench_localizer import trained_or_untrained
 
 from activegeo.data.dataset import GeoDataset
 from activegeo.eval.policies import make_policy
 from activegeo.eval.run import evaluate, subsample
-from activegeo.models.checkpoint import load_trained_localizer
 from activegeo.models.feature_cache import FeatureCache
-from activegeo.models.localizer import build_localizer
-from activegeo.models.tokenizer import WordTokenizer
 
 
 def main() -> None:
@@ -39,14 +37,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     ds = GeoDataset(args.data, args.split)
-    if args.localizer:
-        loc, tok, _ = load_trained_localizer(args.localizer)
-    else:
-        torch.manual_seed(0)
-        tok = WordTokenizer.build(t.text for t in ds.targets if t.text)
-        scene = ds.scenes[0]
-        loc = build_localizer(uav_px=ds.load_view(scene, 1).shape[1], sat_px=ds.load_satellite(scene).shape[1],
-                              vocab_size=tok.vocab_size).eval()
+    loc, tok = trained_or_untrained(ds, args.localizer)
     policy, desc = make_policy(args.policy, loc, tok, args.data, k="random", prompt=args.prompt)
     episodes = subsample(ds.episodes, args.episodes)
     cache = FeatureCache(loc, ds, "cpu")

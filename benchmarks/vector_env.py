@@ -17,15 +17,13 @@ import time
 
 import numpy as np
 import torch
+from bench_localizer import trained_or_untrained
 from gymnasium.vector import SyncVectorEnv
 
 from activegeo.data.dataset import GeoDataset
 from activegeo.env import ActiveGeoEnv, ActiveGeoVectorEnv
 from activegeo.eval.run import episode_specs, prompt_batch, subsample
-from activegeo.models.checkpoint import load_trained_localizer
 from activegeo.models.feature_cache import FeatureCache
-from activegeo.models.localizer import build_localizer
-from activegeo.models.tokenizer import WordTokenizer
 
 
 def _actions(rng: np.random.Generator, masks: np.ndarray) -> np.ndarray:
@@ -61,14 +59,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     ds = GeoDataset(args.data, args.split)
-    if args.localizer:
-        loc, tok, _ = load_trained_localizer(args.localizer)
-    else:
-        torch.manual_seed(0)
-        tok = WordTokenizer.build(t.text for t in ds.targets if t.text)
-        scene = ds.scenes[0]
-        loc = build_localizer(uav_px=ds.load_view(scene, 1).shape[1], sat_px=ds.load_satellite(scene).shape[1],
-                              vocab_size=tok.vocab_size).eval()
+    loc, tok = trained_or_untrained(ds, args.localizer)
     episodes = subsample(ds.episodes, args.episodes)
     specs, prompt = episode_specs(ds, episodes), prompt_batch(ds, episodes, tok, args.prompt)
     sat_px = int(ds.load_satellite(episodes[0].scene).shape[1])

@@ -14,6 +14,7 @@ import os
 import pickle
 import random
 import shutil
+import time
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -297,6 +298,16 @@ def training_loop(run_dir: Path, ctx: DistContext, start: int, total: int, desc:
         yield bar, logger
     finally:
         logger.close()
+
+
+def log_step(logger, bar, ctx, sched, terms: dict, grad_norm, step: int, start: int, t0: float) -> None:
+    """Log one optimizer step's losses (mean over ranks), lr, grad norm and steps/s since
+    ``start`` (at wall time ``t0``); show the loss on the progress bar."""
+    scalars = {f"losses/{k}": ctx.all_reduce_mean(v.detach()).item() for k, v in terms.items()}
+    scalars |= {"charts/lr": sched.get_last_lr()[0], "charts/grad_norm": float(grad_norm),
+                "charts/steps_per_s": (step + 1 - start) / max(1e-9, time.time() - t0)}
+    logger.log(step + 1, scalars)
+    bar.set_postfix(loss=f"{scalars['losses/loss']:.3f}")
 
 
 class ScalarLogger:

@@ -37,6 +37,7 @@ from activegeo.train.common import (
     init_distributed,
     is_finished,
     load_training_state,
+    log_step,
     optimizer_step,
     publish_checkpoint,
     run_key,
@@ -212,11 +213,7 @@ def train_encoder(cfg: EncoderTrainConfig, ctx: DistContext | None = None, progr
                 terms = correspondence_loss(body, b, cfg.tau)
             grad_norm = optimizer_step(terms["loss"], params, opt, sched, cfg.grad_clip, ctx, step, run)
             if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps:
-                scalars = {f"losses/{k}": ctx.all_reduce_mean(v.detach()).item() for k, v in terms.items()}
-                scalars |= {"charts/lr": sched.get_last_lr()[0], "charts/grad_norm": float(grad_norm),
-                            "charts/steps_per_s": (step + 1 - start) / max(1e-9, time.time() - t0)}
-                logger.log(step + 1, scalars)
-                bar.set_postfix(loss=f"{scalars['losses/loss']:.3f}")
+                log_step(logger, bar, ctx, sched, terms, grad_norm, step, start, t0)
             if (step + 1) % cfg.checkpoint_every == 0 or step + 1 == cfg.steps:
                 if ctx.is_main:
                     folder = checkpoint_dir(run, step + 1)
