@@ -137,3 +137,22 @@ def test_encoder_hash_tracks_encoder_weights_only():
     with torch.no_grad():
         loc.sat_encoder.proj.bias.add_(1.0)
     assert loc.encoder_hash() != h
+
+
+def test_satellite_log_prior_zeros_change_nothing_and_a_sharp_prior_moves_the_centre():
+    loc = tiny_localizer().eval()
+    sat, views = _inputs(loc)
+    prompt = random_prompt(3)
+    tokens, pad = loc.encode_prompt(prompt)
+    q = loc.init_query(tokens, pad, views[:, 0])
+    plain = loc.decode(q, pad, sat)
+    zeros = loc.decode(q, pad, sat, sat_log_prior=torch.zeros(3, 36))
+    torch.testing.assert_close(zeros["pred_boxes"], plain["pred_boxes"])
+    torch.testing.assert_close(zeros["pred_logits"], plain["pred_logits"])
+    # a prior that all but rules out every cell but one pulls the map onto that cell
+    cell = 14  # row 2, column 2 of the 6 x 6 grid: centre (2.5 / 6, 2.5 / 6)
+    prior = torch.full((3, 36), -1e4)
+    prior[:, cell] = 0.0
+    sharp = loc.decode(q, pad, sat, sat_log_prior=prior)
+    assert (sharp["sat_attn"].argmax(1) == cell).all()
+    assert torch.allclose(torch.softmax(sharp["sat_attn"], 1)[:, cell], torch.ones(3))

@@ -179,10 +179,14 @@ class Localizer(nn.Module):
         return q_new, view_attn
 
     # --- prediction ------------------------------------------------------------------
-    def decode(self, q, prompt_pad, sat_tokens, sat_index=None) -> dict:
+    def decode(self, q, prompt_pad, sat_tokens, sat_index=None, sat_log_prior=None) -> dict:
         """Q (B, P, d), pad (B, P), satellite tokens (B or 1, Ns, d) ->
         ``pred_logits`` (B, Nq) objectness logits, ``pred_boxes`` (B, Nq, 4) normalized
         cxcywh, ``sat_attn`` (B, Ns) target-cell logits.
+
+        ``sat_log_prior`` (B, Ns): log-weights over satellite cells from outside the query
+        (e.g. another view's map, ``benchmarks/fusion_ceiling.py``); the target-cell map is
+        then ``log_softmax(sat_attn) + sat_log_prior``.  All zeros change no box.
 
         With ``sat_index`` (B,) long, ``sat_tokens`` (S, Ns, d) holds S distinct satellites
         and row b reads satellite ``sat_index[b]``: every satellite-side projection then runs
@@ -198,6 +202,8 @@ class Localizer(nn.Module):
             # a batch-1 satellite broadcasts in the matmul like the learned scores above
             match = self._match(select_rows(sat_emb, sat_index), target)
             sat_attn = sat_attn + self.reid_sat_weight * torch.log_softmax(match, dim=-1)
+        if sat_log_prior is not None:
+            sat_attn = torch.log_softmax(sat_attn.float(), dim=-1) + sat_log_prior.float()
         heat = torch.log1p(torch.softmax(sat_attn, dim=1) * sat_attn.shape[1])
         h = self.query_embed.expand(b, -1, -1)
         for layer in self.decoder:

@@ -1,0 +1,140 @@
+"""How much can a second view add at all?  Fusion with perfect re-identification.
+
+    python benchmarks/fusion_ceiling.py --data data/demo --localizer runs/demo/runs/multiview \
+        [--split test] [--episodes 600] [--prompt P+B+L]
+
+The second view is the fixed-2 baseline's (the same seeded permutation, no visibility
+filter).  Rows, each a mean IoU on the same episodes with its paired difference to the
+first view alone (95% interval, clustered by scene):
+- ``1 view``: Q_1 decoded (the multi-view model at one view);
+- ``2 views, the model``: Attn_mv's update with the second view (what ``fixed 2`` scores);
+- ``view 2 alone, its own prompt``: the second view prompted with its ground-truth point,
+  box and text, the first ignored (episodes whose target view 2 shows);
+- ``perfect re-id, mixture`` / ``product``: the two prompted views' satellite target maps
+  combined, ``(p_1 + p_2) / 2`` or ``p_1 p_2``, then decoded with Q_1
+  (``Localizer.decode(sat_log_prior=...)``); where view 2 does not show the target it adds
+  nothing.  Re-identification is free here, so this bounds what fusing two views' maps can win;
+- ``model's re-id, mixture``: the same, but view 2's prompt is the point at the cell Attn_mv
+  attends to most (plus the text) — what the model's own re-identification allows;
+- ``better of the two (uses GT)``: the per-episode max of view 1 and view 2 prompted.
+The last line is the ceiling: perfect re-id mixture minus one view.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+import numpy as np
+import torch
+
+from activegeo.data.dataset import GeoDataset
+from activegeo.data.samples import prompt_item, satellite_target
+from activegeo.eval.metrics import paired_difference
+from activegeo.eval.run import subsample
+from activegeo.geometry import boxes as bx
+from activegeo.models.blocks import top_box
+from activegeo.models.checkpoint import load_trained_localizer
+from activegeo.models.feature_cache import FeatureCache
+from activegeo.models.prompt_encoder import make_prompt_batch
+from activegeo.rollout.policies import FixedKPolicy
+from activegeo.utils.precision import autocast, resolve_precision
+
+ROWS = ("1 view", "2 views, the model", "view 2 alone, its own prompt", "perfect re-id, mixture",
+        "perfect re-id, product", "model's re-id, mixture", "better of the two (uses GT)")
+
+
+def top_iou(out: dict, gt: torch.Tensor) -> np.ndarray:
+    """Decode output, gt (B, 4) normalized cxcywh -> (B,) IoU of the top box."""
+    box = top_box(out)[0].double()
+    return bx.iou(bx.cxcywh_to_xyxy(box), bx.cxcywh_to_xyxy(gt.double())).numpy()
+
+
+def mixture_prior(lp1: torch.Tensor, lp2: torch.Tensor, use: torch.Tensor) -> torch.Tensor:
+    """Log-prior that turns view 1's map ``lp1`` (B, Ns) into ``(p_1 + p_2) / 2`` in the rows
+    ``use`` (B,) bool, and leaves the others alone (zeros)."""
+    mix = torch.logaddexp(lp1, lp2) - math.log(2.0) - lp1
+    return torch.where(use[:, None], mix, torch.zeros_like(mix))
+
+
+@torch.no_grad()
+def fuse_chunk(loc, tok, ds, cache, eps, prompt: str, precision: str) -> dict[str, np.ndarray]:
+    """IoUs of every row of ROWS for one chunk of episodes (NaN where a row does not apply)."""
+    px, sat_px = loc.config["uav_px"], loc.config["sat_px"]
+    grid = loc.uav_encoder.grid(px)
+    feats = cache.get_many([e.scene for e in eps])
+    targets = [ds.target(e.scene, e.target) for e in eps]
+    second = [FixedKPolicy(2).view_order(e, f.available.numpy())[0] for e, f in zip(eps, feats, strict=True)]
+    sat = torch.stack([f.sat for f in feats])
+    view1 = torch.stack([f.views[e.initial_view - 1] for e, f in zip(eps, feats, strict=True)])
+    view2 = torch.stack([f.views[v - 1] for v, f in zip(second, feats, strict=True)])
+    gt = torch.stack([satellite_target(t, sat_px, sat_px) for t in targets])
+    shows = torch.tensor([t.points[v - 1] is not None for t, v in zip(targets, second, strict=True)])
+    out: dict[str, np.ndarray] = {}
+    with autocast(precision, sat.device):
+        tokens, pad = loc.encode_prompt(make_prompt_batch(eps, px, tok, prompt))
+        q1 = loc.init_query(tokens, pad, view1)
+        o1 = loc.decode(q1, pad, sat)
+        q2, attn = loc.update_query(q1, pad, view2, need_weights=True)
+        out["2 views, the model"] = top_iou(loc.decode(q2, pad, sat), gt)
+        # view 2 with its own ground-truth prompt; rows it does not show get view 1's prompt
+        # (their map is then ignored)
+        items2 = [prompt_item(t, v, px) if s else e for t, v, s, e in zip(targets, second, shows, eps, strict=True)]
+        tok2, pad2 = loc.encode_prompt(make_prompt_batch(items2, px, tok, prompt))
+        o2 = loc.decode(loc.init_query(tok2, pad2, view2), pad2, sat)
+        # the model's own re-identification: the cell Attn_mv looks at most, as a point
+        cells = attn.float().argmax(1).tolist()
+        items3 = [{"point": ((c % grid[1] + 0.5) * px / grid[1], (c // grid[1] + 0.5) * px / grid[0]),
+                   "box": None, "text": e.text} for c, e in zip(cells, eps, strict=True)]
+        tok3, pad3 = loc.encode_prompt(make_prompt_batch(items3, px, tok, "P+L"))
+        o3 = loc.decode(loc.init_query(tok3, pad3, view2), pad3, sat)
+        lp1, lp2, lp3 = (torch.log_softmax(o["sat_attn"].float(), -1) for o in (o1, o2, o3))
+        mixed = loc.decode(q1, pad, sat, sat_log_prior=mixture_prior(lp1, lp2, shows))
+        product = loc.decode(q1, pad, sat, sat_log_prior=torch.where(shows[:, None], lp2, 0.0))
+        reid_mixed = loc.decode(q1, pad, sat, sat_log_prior=mixture_prior(lp1, lp3, torch.ones_like(shows)))
+    out["1 view"] = top_iou(o1, gt)
+    alone = top_iou(o2, gt)
+    out["view 2 alone, its own prompt"] = np.where(shows.numpy(), alone, np.nan)
+    out["perfect re-id, mixture"] = top_iou(mixed, gt)
+    out["perfect re-id, product"] = top_iou(product, gt)
+    out["model's re-id, mixture"] = top_iou(reid_mixed, gt)
+    out["better of the two (uses GT)"] = np.where(shows.numpy(), np.maximum(out["1 view"], alone), out["1 view"])
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--localizer", required=True, help="a multiview localizer run")
+    ap.add_argument("--split", default="test")
+    ap.add_argument("--prompt", default="P+B+L")
+    ap.add_argument("--episodes", type=int, default=600)
+    ap.add_argument("--precision", default="auto")
+    ap.add_argument("--threads", type=int, default=2)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+
+    loc, tok, _ = load_trained_localizer(args.localizer)
+    loc.eval()
+    ds = GeoDataset(args.data, args.split)
+    precision = resolve_precision(args.precision, torch.device("cpu"))
+    cache = FeatureCache(loc, ds, "cpu", precision=precision)
+    eps = subsample(ds.episodes, args.episodes)
+    chunks = [fuse_chunk(loc, tok, ds, cache, eps[lo:lo + 128], args.prompt, precision)
+              for lo in range(0, len(eps), 128)]
+    ious = {k: np.concatenate([c[k] for c in chunks]) for k in ROWS}
+    scenes = np.array([e.scene for e in eps])
+    print(f"{args.localizer} on {args.split} ({len(eps)} episodes, prompt {args.prompt}; "
+          "second view = fixed 2's)")
+    for k in ROWS:
+        ok = ~np.isnan(ious[k])
+        d = paired_difference(ious[k][ok].tolist(), ious["1 view"][ok].tolist(), scenes[ok].tolist())
+        print(f"  {k:32s} mIoU {ious[k][ok].mean():.3f} (n={ok.sum()})  vs 1 view {d['diff']:+.3f} "
+              f"[{d['lo']:+.3f}, {d['hi']:+.3f}]")
+    d = paired_difference(ious["perfect re-id, mixture"].tolist(), ious["1 view"].tolist(), scenes.tolist())
+    print(f"ceiling of fusing two views (perfect re-id, mixture) - 1 view: {d['diff']:+.3f} "
+          f"[{d['lo']:+.3f}, {d['hi']:+.3f}]")
+
+
+if __name__ == "__main__":
+    main()
