@@ -3,7 +3,7 @@
     python benchmarks/fusion_ceiling.py --data data/demo --localizer runs/demo/runs/multiview \
         [--split test] [--episodes 600] [--prompt P+B+L]
 
-The second view is the fixed-2 baseline's (the same seeded permutation, no visibility
+The second view is the fixed-2 baseline's (views 3 and 4: fixed 4's) (the same seeded permutation, no visibility
 filter).  Rows, each a mean IoU on the same episodes with its paired difference to the
 first view alone (95% interval, clustered by scene):
 - ``1 view``: Q_1 decoded (the multi-view model at one view);
@@ -16,14 +16,15 @@ first view alone (95% interval, clustered by scene):
   nothing.  Re-identification is free here, so this bounds what fusing two views' maps can win;
 - ``model's re-id, mixture``: the same, but view 2's prompt is the point at the cell Attn_mv
   attends to most (plus the text) — what the model's own re-identification allows;
-- ``better of the two (uses GT)``: the per-episode max of view 1 and view 2 prompted.
+- ``better of the two (uses GT)``: the per-episode max of view 1 and view 2 prompted;
+- ``4 views, the model`` and ``perfect re-id, mixture of 3 / 4 views``: the same with views
+  3 and 4 of the fixed-k order (with three or four views the maps can outvote a wrong one).
 The last line is the ceiling: perfect re-id mixture minus one view.
 """
 
 from __future__ import annotations
 
 import argparse
-import math
 
 import numpy as np
 import torch
@@ -41,7 +42,8 @@ from activegeo.rollout.policies import FixedKPolicy
 from activegeo.utils.precision import autocast, resolve_precision
 
 ROWS = ("1 view", "2 views, the model", "view 2 alone, its own prompt", "perfect re-id, mixture",
-        "perfect re-id, product", "model's re-id, mixture", "better of the two (uses GT)")
+        "perfect re-id, product", "model's re-id, mixture", "better of the two (uses GT)",
+        "4 views, the model", "perfect re-id, mixture of 3 views", "perfect re-id, mixture of 4 views")
 
 
 def top_iou(out: dict, gt: torch.Tensor) -> np.ndarray:
@@ -50,11 +52,14 @@ def top_iou(out: dict, gt: torch.Tensor) -> np.ndarray:
     return bx.iou(bx.cxcywh_to_xyxy(box), bx.cxcywh_to_xyxy(gt.double())).numpy()
 
 
-def mixture_prior(lp1: torch.Tensor, lp2: torch.Tensor, use: torch.Tensor) -> torch.Tensor:
-    """Log-prior that turns view 1's map ``lp1`` (B, Ns) into ``(p_1 + p_2) / 2`` in the rows
-    ``use`` (B,) bool, and leaves the others alone (zeros)."""
-    mix = torch.logaddexp(lp1, lp2) - math.log(2.0) - lp1
-    return torch.where(use[:, None], mix, torch.zeros_like(mix))
+def mixture_prior(lp1: torch.Tensor, others: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
+    """Log-prior that turns view 1's map ``lp1`` (B, Ns) into the mean of its probabilities and
+    those of every other view's map ``lp`` (B, Ns) in the rows where ``use`` (B,) bool holds."""
+    total, count = lp1.exp(), torch.ones(lp1.shape[0], 1)
+    for lp, use in others:
+        total = total + torch.where(use[:, None], lp.exp(), 0.0)
+        count = count + use[:, None].float()
+    return torch.log((total / count).clamp_min(1e-30)) - lp1
 
 
 @torch.no_grad()
@@ -64,41 +69,56 @@ def fuse_chunk(loc, tok, ds, cache, eps, prompt: str, precision: str) -> dict[st
     grid = loc.uav_encoder.grid(px)
     feats = cache.get_many([e.scene for e in eps])
     targets = [ds.target(e.scene, e.target) for e in eps]
-    second = [FixedKPolicy(2).view_order(e, f.available.numpy())[0] for e, f in zip(eps, feats, strict=True)]
+    # views 2, 3, 4 of the fixed-k order (the same permutation for every k)
+    later = [FixedKPolicy(4).view_order(e, f.available.numpy())[:3] for e, f in zip(eps, feats, strict=True)]
     sat = torch.stack([f.sat for f in feats])
-    view1 = torch.stack([f.views[e.initial_view - 1] for e, f in zip(eps, feats, strict=True)])
-    view2 = torch.stack([f.views[v - 1] for v, f in zip(second, feats, strict=True)])
     gt = torch.stack([satellite_target(t, sat_px, sat_px) for t in targets])
-    shows = torch.tensor([t.points[v - 1] is not None for t, v in zip(targets, second, strict=True)])
+
+    def tokens_of(step: int) -> torch.Tensor:  # (B, N, d): each episode's view at ``step`` (0 = initial)
+        ids = [e.initial_view if step == 0 else order[step - 1] for e, order in zip(eps, later, strict=True)]
+        return torch.stack([f.views[v - 1] for v, f in zip(ids, feats, strict=True)])
+
+    def prompted(step: int):
+        """Each episode's view ``step`` prompted with its own ground truth -> (its map, shows)."""
+        shows = torch.tensor([t.points[o[step - 1] - 1] is not None for t, o in zip(targets, later, strict=True)])
+        # rows whose view does not show the target get view 1's prompt; their map is ignored
+        items = [prompt_item(t, o[step - 1], px) if s else e
+                 for t, o, s, e in zip(targets, later, shows, eps, strict=True)]
+        tok_s, pad_s = loc.encode_prompt(make_prompt_batch(items, px, tok, prompt))
+        o = loc.decode(loc.init_query(tok_s, pad_s, tokens_of(step)), pad_s, sat)
+        return o, shows
+
     out: dict[str, np.ndarray] = {}
     with autocast(precision, sat.device):
         tokens, pad = loc.encode_prompt(make_prompt_batch(eps, px, tok, prompt))
-        q1 = loc.init_query(tokens, pad, view1)
+        q1 = loc.init_query(tokens, pad, tokens_of(0))
         o1 = loc.decode(q1, pad, sat)
-        q2, attn = loc.update_query(q1, pad, view2, need_weights=True)
-        out["2 views, the model"] = top_iou(loc.decode(q2, pad, sat), gt)
-        # view 2 with its own ground-truth prompt; rows it does not show get view 1's prompt
-        # (their map is then ignored)
-        items2 = [prompt_item(t, v, px) if s else e for t, v, s, e in zip(targets, second, shows, eps, strict=True)]
-        tok2, pad2 = loc.encode_prompt(make_prompt_batch(items2, px, tok, prompt))
-        o2 = loc.decode(loc.init_query(tok2, pad2, view2), pad2, sat)
+        q, attn = loc.update_query(q1, pad, tokens_of(1), need_weights=True)
+        out["2 views, the model"] = top_iou(loc.decode(q, pad, sat), gt)
+        for step in (2, 3):
+            q = loc.update_query(q, pad, tokens_of(step))
+        out["4 views, the model"] = top_iou(loc.decode(q, pad, sat), gt)
+        maps = [prompted(step) for step in (1, 2, 3)]
         # the model's own re-identification: the cell Attn_mv looks at most, as a point
         cells = attn.float().argmax(1).tolist()
         items3 = [{"point": ((c % grid[1] + 0.5) * px / grid[1], (c // grid[1] + 0.5) * px / grid[0]),
                    "box": None, "text": e.text} for c, e in zip(cells, eps, strict=True)]
         tok3, pad3 = loc.encode_prompt(make_prompt_batch(items3, px, tok, "P+L"))
-        o3 = loc.decode(loc.init_query(tok3, pad3, view2), pad3, sat)
-        lp1, lp2, lp3 = (torch.log_softmax(o["sat_attn"].float(), -1) for o in (o1, o2, o3))
-        mixed = loc.decode(q1, pad, sat, sat_log_prior=mixture_prior(lp1, lp2, shows))
-        product = loc.decode(q1, pad, sat, sat_log_prior=torch.where(shows[:, None], lp2, 0.0))
-        reid_mixed = loc.decode(q1, pad, sat, sat_log_prior=mixture_prior(lp1, lp3, torch.ones_like(shows)))
+        o3 = loc.decode(loc.init_query(tok3, pad3, tokens_of(1)), pad3, sat)
+        lp1, lp3 = (torch.log_softmax(o["sat_attn"].float(), -1) for o in (o1, o3))
+        lps = [(torch.log_softmax(o["sat_attn"].float(), -1), shows) for o, shows in maps]
+        for k, name in ((2, "perfect re-id, mixture"), (3, "perfect re-id, mixture of 3 views"),
+                        (4, "perfect re-id, mixture of 4 views")):
+            out[name] = top_iou(loc.decode(q1, pad, sat, sat_log_prior=mixture_prior(lp1, lps[: k - 1])), gt)
+        lp2, shows2 = lps[0]
+        product = loc.decode(q1, pad, sat, sat_log_prior=torch.where(shows2[:, None], lp2, 0.0))
+        reid_mixed = loc.decode(q1, pad, sat, sat_log_prior=mixture_prior(lp1, [(lp3, torch.ones_like(shows2))]))
     out["1 view"] = top_iou(o1, gt)
-    alone = top_iou(o2, gt)
-    out["view 2 alone, its own prompt"] = np.where(shows.numpy(), alone, np.nan)
-    out["perfect re-id, mixture"] = top_iou(mixed, gt)
+    alone = top_iou(maps[0][0], gt)
+    out["view 2 alone, its own prompt"] = np.where(shows2.numpy(), alone, np.nan)
     out["perfect re-id, product"] = top_iou(product, gt)
     out["model's re-id, mixture"] = top_iou(reid_mixed, gt)
-    out["better of the two (uses GT)"] = np.where(shows.numpy(), np.maximum(out["1 view"], alone), out["1 view"])
+    out["better of the two (uses GT)"] = np.where(shows2.numpy(), np.maximum(out["1 view"], alone), out["1 view"])
     return out
 
 

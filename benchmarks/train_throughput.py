@@ -3,14 +3,15 @@
     python benchmarks/train_throughput.py --data data/demo [--steps 10] [--threads 2]
 
 At the demo's sizes (fresh seeded weights: speed does not depend on what was learned),
-for the base (stage-0) training step, the multi-view (stage-1) step, an SFT step, a GRPO
+for the base (stage-0) training step (cold, and with the frozen encoder's satellite
+embeddings already cached as late in training), the multi-view (stage-1) step, an SFT step, a GRPO
 rollout batch (one engine batch of G = 32 sampled trajectories for 8 initial episodes) and
 a batched evaluation (256 episodes, fixed 2 views): FLOPs per step counted by
 ``torch.utils.flop_counter.FlopCounterMode`` (matmuls and convolutions, forward and
 backward), seconds per step (median over ``--steps`` warm steps) in fp32 and under bf16
 autocast, and the utilization = FLOPs / seconds / the matmul peak of the same dtype,
 measured in the same run (square matmuls, n = 1024 and 2048, best of both).  The last line
-is the base training step's utilization at the project's default precision (``auto``).
+is the base training step's utilization at the project's default precision (``auto``), cold.
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ from activegeo.train import localizer as trainer
 from activegeo.train.common import DistContext
 from activegeo.train.grpo import GroupSampler
 from activegeo.train.localizer import preset
+from activegeo.train.sat_embeddings import SatelliteEmbeddingCache
 from activegeo.utils.precision import autocast, resolve_precision
 from activegeo.utils.seeding import derive_seed
 
@@ -69,6 +71,8 @@ def timed(fn, steps: int) -> float:
 
 
 def flops_of(fn) -> int:
+    """FLOPs of a warm ``fn(0)`` (after one uncounted call: a cache is filled by then)."""
+    fn(0)
     with FlopCounterMode(display=False) as counter:
         fn(0)
     return counter.get_total_flops()
@@ -110,17 +114,26 @@ class Stages:
         loss.backward()
         opt.step()
 
-    def base(self, precision: str):
+    def base(self, precision: str, cached: bool = False):
+        """The trainer's base step; ``cached``: with the trainer's satellite-embedding cache
+        already holding every satellite of the step (two batches, repeated), as it does for
+        ~99% of them by the end of the demo's 3,500 steps (16k distinct satellites)."""
         params = trainer._trainable(self.loc, "single", False)
         self.loc.train()
         opt = torch.optim.AdamW(params, lr=1e-4)
         g = torch.Generator()
+        sat_cache = SatelliteEmbeddingCache(self.loc.sat_encoder) if cached else None
 
         def step(i):
-            terms = trainer._single_step(self.cfg, self.loc, self.samples, self.tok, i + 100, self.ctx,
-                                         g, precision)
+            batch = 100 + (i % 2 if cached else i)
+            g.manual_seed(batch)  # the trainer reseeds the augmentation per step too
+            terms = trainer._single_step(self.cfg, self.loc, self.samples, self.tok, batch, self.ctx,
+                                         g, precision, sat_cache)
             self._opt_step(params, terms["loss"], opt)
         return step
+
+    def base_cached(self, precision: str):
+        return self.base(precision, cached=True)
 
     def multiview(self, precision: str):
         params = trainer._trainable(self.loc, "multiview", False)
@@ -188,7 +201,8 @@ def main() -> None:
     print(f"matmul peak, {args.threads} threads: fp32 {peaks['fp32'] / 1e9:.0f} GFLOP/s, "
           f"bf16 {peaks['bf16'] / 1e9:.0f} GFLOP/s ({peaks['bf16'] / peaks['fp32']:.1f}x)")
     stages = Stages(args.data, args.encoder)
-    names = {"base": "base step (stage 0, batch 32)", "multiview": "multi-view step (stage 1, batch 32)",
+    names = {"base": "base step (stage 0, batch 32)",
+             "base_cached": "  the same, satellite embeddings cached", "multiview": "multi-view step (stage 1, batch 32)",
              "sft": "SFT step (batch 256)", "grpo_rollout": "GRPO rollout batch (8 x 32)",
              "evaluation": "batched evaluation (256 eps, 2 views)"}
     print(f"{'stage':<40}{'GFLOP':>8}{'fp32 s':>9}{'bf16 s':>9}{'speed-up':>9}{'fp32 util':>11}{'bf16 util':>11}")

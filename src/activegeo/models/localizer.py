@@ -98,8 +98,11 @@ class Localizer(nn.Module):
         """(B, 3, U, U) float [0, 1] -> UAV tokens (B, N, d) with positional encoding."""
         return self.uav_encoder(images)
 
-    def encode_satellite(self, images: torch.Tensor) -> torch.Tensor:
-        """(B, 3, S, S) float [0, 1] -> satellite tokens (B, Ns, d) with positional encoding."""
+    def encode_satellite(self, images: torch.Tensor, reid_emb: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, 3, S, S) float [0, 1] -> satellite tokens (B, Ns, d) with positional encoding.
+        ``reid_emb`` (B, Ns, e): the dual encoder's frozen embeddings of ``images``, if known."""
+        if reid_emb is not None:
+            return self.sat_encoder(images, reid_emb=reid_emb)
         return self.sat_encoder(images)
 
     def encode_prompt(self, prompt: PromptBatch) -> tuple[torch.Tensor, torch.Tensor]:

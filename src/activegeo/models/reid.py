@@ -93,10 +93,12 @@ class DualEncoder(nn.Module):
         with torch.no_grad():
             return self.reid(images)
 
-    def forward(self, images: torch.Tensor) -> torch.Tensor:
+    def forward(self, images: torch.Tensor, reid_emb: torch.Tensor | None = None) -> torch.Tensor:
+        """``reid_emb``: the frozen body's embeddings of ``images`` computed earlier (B, N, e),
+        e.g. by :class:`~activegeo.train.sat_embeddings.SatelliteEmbeddingCache`."""
         fmap = self.cnn.proj(self.cnn.body(images * 2 - 1))  # (B, d, h, w)
         b, d, h, w = fmap.shape
-        emb = self.reid_embeddings(images)  # (B, h*w, e) float32
+        emb = self.reid_embeddings(images) if reid_emb is None else reid_emb  # (B, h*w, e) float32
         fused = fmap + self.reid_proj(emb.to(fmap.dtype)).transpose(1, 2).reshape(b, d, h, w)
         tokens = _flatten_with_pos(fused)
         return torch.cat([tokens, emb.to(tokens.dtype)], dim=-1)

@@ -40,13 +40,15 @@ def random_subsets(n: int, g: torch.Generator, has_text: list[bool], has_box: li
 @dataclass
 class SingleViewBatch:
     """Stage-0 batch: views (B, 3, U, U), satellites (B, 3, S, S) in [0, 1], targets
-    (B, 4) normalized cxcywh on the satellite, prompt items (dicts) and their subsets."""
+    (B, 4) normalized cxcywh on the satellite, prompt items (dicts) and their subsets, the
+    samples' scene names."""
 
     views: torch.Tensor
     satellites: torch.Tensor
     targets: torch.Tensor
     items: list[dict]
     subsets: list[frozenset]
+    scenes: list[str]
 
 
 def single_view_batch(samples: TargetViewDataset, batch_size: int, seed: int, step: int,
@@ -58,7 +60,7 @@ def single_view_batch(samples: TargetViewDataset, batch_size: int, seed: int, st
     subsets = random_subsets(batch_size, g, [bool(it["text"]) for it in items],
                              [it["box"] is not None for it in items])
     return SingleViewBatch(*(torch.stack([s[k] for s in drawn]) for k in ("view", "satellite", "target")),
-                           items, subsets)
+                           items, subsets, [s["scene"] for s in drawn])
 
 
 @dataclass

@@ -34,7 +34,7 @@ from activegeo.models.feature_cache import FeatureCache
 from activegeo.models.losses import multiview_loss, reid_loss, single_view_loss
 from activegeo.models.prompt_encoder import make_prompt_batch
 from activegeo.models.registry import architecture_of, build_model, is_multiview
-from activegeo.models.reid import point_cell
+from activegeo.models.reid import DualEncoder, point_cell
 from activegeo.models.tokenizer import HFTokenizer, WordTokenizer
 from activegeo.train.batches import random_subsets, sample_trajectories, single_view_batch
 from activegeo.train.common import (
@@ -53,6 +53,7 @@ from activegeo.train.common import (
     training_loop,
     warmup_cosine,
 )
+from activegeo.train.sat_embeddings import SatelliteEmbeddingCache
 from activegeo.utils.config import input_path, output_path
 from activegeo.utils.errors import UserError
 from activegeo.utils.precision import autocast, resolve_precision, to_fp32
@@ -246,19 +247,25 @@ def _param_groups(loc, params: list[torch.nn.Parameter], lr: float, pretrained_l
     return [g for g in groups if g["params"]]
 
 
-def _single_step(cfg, loc, samples, tok, step, ctx, g_aug, precision):
+def _single_step(cfg, loc, samples, tok, step, ctx, g_aug, precision, sat_cache):
     batch = single_view_batch(samples, cfg.batch_size, cfg.seed, step, ctx.rank)
     sats, targets = batch.satellites, batch.targets
     items = batch.items
+    keys = [(s, 0, False) for s in batch.scenes]  # (scene, quarter turns, mirrored)
     if cfg.dihedral:
-        sats, targets, texts, _, _ = augment_batch(sats, targets, g_aug, [it["text"] for it in items])
+        sats, targets, texts, ks, flips = augment_batch(sats, targets, g_aug, [it["text"] for it in items])
         items = [{**it, "text": t} for it, t in zip(items, texts, strict=True)]
+        keys = list(zip(batch.scenes, ks.tolist(), flips.tolist(), strict=True))
     dev = ctx.device
     # the baselines are point-prompt methods (Table 1(a)); MoPT trains on random prompt subsets
     subsets = batch.subsets if is_multiview(loc) else [frozenset("P")] * len(items)
     prompt = make_prompt_batch(items, batch.views.shape[-1], tok, subsets).to(dev)
     with autocast(precision, dev):
-        sat_tokens = loc.encode_satellite(sats.to(dev))
+        sats = sats.to(dev)
+        if sat_cache is None:
+            sat_tokens = loc.encode_satellite(sats)
+        else:
+            sat_tokens = loc.encode_satellite(sats, reid_emb=sat_cache.get(keys, sats))
         view_tokens = loc.encode_views(batch.views.to(dev))[:, None]
         mask = torch.ones(view_tokens.shape[:2], dtype=torch.bool, device=dev)
         out = to_fp32(loc(sat_tokens, view_tokens, mask, prompt)[0])
@@ -345,7 +352,9 @@ def train_localizer(cfg: LocalizerTrainConfig, ctx: DistContext | None = None, p
         run.mkdir(parents=True, exist_ok=True)
         save_run(run, cfg, key, world_size=ctx.world_size, model_resolved=loc.config,
                  precision_resolved=precision)
-    cache = None
+    cache = sat_cache = None
+    if cfg.stage == "single" and isinstance(loc.sat_encoder, DualEncoder):
+        sat_cache = SatelliteEmbeddingCache(loc.sat_encoder)
     if cfg.stage == "multiview":
         scenes = train.scenes[: cfg.max_scenes] if cfg.max_scenes else train.scenes
         keep = set(scenes)
@@ -357,7 +366,7 @@ def train_localizer(cfg: LocalizerTrainConfig, ctx: DistContext | None = None, p
         for step in bar:
             g_aug.manual_seed(cfg.seed * 1_000_003 + step * 7919 + ctx.rank)
             if cfg.stage == "single":
-                terms = _single_step(cfg, loc, samples, tok, step, ctx, g_aug, precision)
+                terms = _single_step(cfg, loc, samples, tok, step, ctx, g_aug, precision, sat_cache)
             else:
                 terms = _multiview_step(cfg, loc, samples, tok, cache, step, ctx, precision)
             grad_norm = optimizer_step(terms["loss"], params, opt, sched, cfg.grad_clip, ctx, step, run)
