@@ -19,7 +19,9 @@ first view alone (95% interval, clustered by scene):
 - ``better of the two (uses GT)``: the per-episode max of view 1 and view 2 prompted;
 - ``4 views, the model`` and ``perfect re-id, mixture of 3 / 4 views``: the same with views
   3 and 4 of the fixed-k order (with three or four views the maps can outvote a wrong one).
-The last line is the ceiling: perfect re-id mixture minus one view.
+Then how often both prompted views miss (IoU < 0.1) and whether on the same place (their
+boxes overlap by IoU > 0.5): errors the views share are what no fusion can fix.  The last
+line is the ceiling: perfect re-id mixture minus one view.
 """
 
 from __future__ import annotations
@@ -114,6 +116,8 @@ def fuse_chunk(loc, tok, ds, cache, eps, prompt: str, precision: str) -> dict[st
         product = loc.decode(q1, pad, sat, sat_log_prior=torch.where(shows2[:, None], lp2, 0.0))
         reid_mixed = loc.decode(q1, pad, sat, sat_log_prior=mixture_prior(lp1, [(lp3, torch.ones_like(shows2))]))
     out["1 view"] = top_iou(o1, gt)
+    # where the two prompted views' answers land relative to each other
+    out["agreement"] = np.where(shows2.numpy(), top_iou(o1, top_box(maps[0][0])[0]), np.nan)
     alone = top_iou(maps[0][0], gt)
     out["view 2 alone, its own prompt"] = np.where(shows2.numpy(), alone, np.nan)
     out["perfect re-id, product"] = top_iou(product, gt)
@@ -142,7 +146,7 @@ def main() -> None:
     eps = subsample(ds.episodes, args.episodes)
     chunks = [fuse_chunk(loc, tok, ds, cache, eps[lo:lo + 128], args.prompt, precision)
               for lo in range(0, len(eps), 128)]
-    ious = {k: np.concatenate([c[k] for c in chunks]) for k in ROWS}
+    ious = {k: np.concatenate([c[k] for c in chunks]) for k in (*ROWS, "agreement")}
     scenes = np.array([e.scene for e in eps])
     print(f"{args.localizer} on {args.split} ({len(eps)} episodes, prompt {args.prompt}; "
           "second view = fixed 2's)")
@@ -151,6 +155,13 @@ def main() -> None:
         d = paired_difference(ious[k][ok].tolist(), ious["1 view"][ok].tolist(), scenes[ok].tolist())
         print(f"  {k:32s} mIoU {ious[k][ok].mean():.3f} (n={ok.sum()})  vs 1 view {d['diff']:+.3f} "
               f"[{d['lo']:+.3f}, {d['hi']:+.3f}]")
+    # are the views wrong about the same thing?  (episodes whose view 2 shows the target)
+    miss1, miss2 = ious["1 view"] < 0.1, ious["view 2 alone, its own prompt"] < 0.1
+    shown = ~np.isnan(ious["agreement"])
+    both = miss1 & miss2 & shown
+    print(f"  view 1 misses (IoU < 0.1) in {miss1[shown].mean():.1%}; of those, view 2 prompted misses too in "
+          f"{both.sum() / max((miss1 & shown).sum(), 1):.1%}, on the same place (boxes' IoU > 0.5) in "
+          f"{(both & (ious['agreement'] > 0.5)).sum() / max(both.sum(), 1):.1%} of the double misses")
     d = paired_difference(ious["perfect re-id, mixture"].tolist(), ious["1 view"].tolist(), scenes.tolist())
     print(f"ceiling of fusing two views (perfect re-id, mixture) - 1 view: {d['diff']:+.3f} "
           f"[{d['lo']:+.3f}, {d['hi']:+.3f}]")
