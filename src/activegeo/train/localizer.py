@@ -247,7 +247,8 @@ def _param_groups(loc, params: list[torch.nn.Parameter], lr: float, pretrained_l
     return [g for g in groups if g["params"]]
 
 
-def _single_step(cfg, loc, samples, tok, step, ctx, g_aug, precision, sat_cache):
+def _single_step(cfg, loc, samples, tok, step, ctx, g_aug, precision, sat_cache=None):
+    """One base step's loss terms; ``sat_cache``: a :class:`SatelliteEmbeddingCache` for a dual encoder."""
     batch = single_view_batch(samples, cfg.batch_size, cfg.seed, step, ctx.rank)
     sats, targets = batch.satellites, batch.targets
     items = batch.items
