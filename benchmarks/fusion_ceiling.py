@@ -26,10 +26,9 @@ line is the ceiling: perfect re-id mixture minus one view.
 
 from __future__ import annotations
 
-import argparse
-
 import numpy as np
 import torch
+from bench_localizer import episode_probe_parser
 
 from activegeo.data.dataset import GeoDataset
 from activegeo.data.samples import prompt_item, satellite_target
@@ -127,14 +126,8 @@ def fuse_chunk(loc, tok, ds, cache, eps, prompt: str, precision: str) -> dict[st
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", required=True)
-    ap.add_argument("--localizer", required=True, help="a multiview localizer run")
-    ap.add_argument("--split", default="test")
-    ap.add_argument("--prompt", default="P+B+L")
-    ap.add_argument("--episodes", type=int, default=600)
+    ap = episode_probe_parser(__doc__.splitlines()[0], episodes=600)
     ap.add_argument("--precision", default="auto")
-    ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
 

@@ -15,10 +15,9 @@ views gains where the target is visible and loses nothing where it is not).
 
 from __future__ import annotations
 
-import argparse
-
 import numpy as np
 import torch
+from bench_localizer import episode_probe_parser
 
 from activegeo.data.dataset import GeoDataset
 from activegeo.eval.run import evaluate
@@ -46,13 +45,7 @@ class LookaheadRecorder:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", required=True)
-    ap.add_argument("--localizer", required=True, help="a multiview (or base) localizer run")
-    ap.add_argument("--split", default="test")
-    ap.add_argument("--prompt", default="P+B+L")
-    ap.add_argument("--episodes", type=int, default=300)
-    ap.add_argument("--threads", type=int, default=2)
+    ap = episode_probe_parser(__doc__.splitlines()[0], episodes=300)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
 
