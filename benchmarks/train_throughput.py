@@ -25,6 +25,7 @@ from pathlib import Path
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
+from activegeo.cli.flags import key_value_pairs
 from activegeo.data.dataset import GeoDataset
 from activegeo.data.samples import TargetViewDataset
 from activegeo.eval.run import episode_specs, prompt_batch, subsample
@@ -81,7 +82,7 @@ def flops_of(fn) -> int:
 class Stages:
     """The five measured stages on one dataset, each as ``fn(precision) -> step(i)``."""
 
-    def __init__(self, data: str, encoder: str | None):
+    def __init__(self, data: str, encoder: str | None, model: dict | None = None):
         self.ctx = DistContext()
         self.train = GeoDataset(data, "train")
         self.samples = TargetViewDataset(self.train)
@@ -90,6 +91,7 @@ class Stages:
         settings = {**self.cfg.model, **trainer._image_sizes(self.train), "vocab_size": tok.vocab_size}
         if encoder:  # its shape; without one the encoder keeps its random weights of the default shape
             settings = trainer._reid_settings({**settings, "reid_encoder": encoder})[1]
+        settings.update(model or {})
         torch.manual_seed(0)
         self.loc = trainer.build_model(**settings)
         self.tok = tok
@@ -191,6 +193,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", required=True, help="a demo dataset (activegeo data build --preset demo)")
     ap.add_argument("--encoder", help="a trained encoder run (default: a random one of the same shape)")
+    ap.add_argument("--model", action="append", default=[], metavar="KEY=VALUE",
+                    help="a localizer setting other than the demo's (models.localizer.DEFAULTS), e.g. d=128")
+    ap.add_argument("--stages", default="all",
+                    help="comma-separated subset: base,base_cached,multiview,sft,grpo_rollout,evaluation")
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
@@ -200,11 +206,16 @@ def main() -> None:
     peaks = {"fp32": matmul_peak(torch.float32), "bf16": matmul_peak(torch.bfloat16)}
     print(f"matmul peak, {args.threads} threads: fp32 {peaks['fp32'] / 1e9:.0f} GFLOP/s, "
           f"bf16 {peaks['bf16'] / 1e9:.0f} GFLOP/s ({peaks['bf16'] / peaks['fp32']:.1f}x)")
-    stages = Stages(args.data, args.encoder)
+    stages = Stages(args.data, args.encoder, key_value_pairs(args.model))
     names = {"base": "base step (stage 0, batch 32)",
              "base_cached": "  the same, satellite embeddings cached", "multiview": "multi-view step (stage 1, batch 32)",
              "sft": "SFT step (batch 256)", "grpo_rollout": "GRPO rollout batch (8 x 32)",
              "evaluation": "batched evaluation (256 eps, 2 views)"}
+    if args.stages != "all":
+        wanted = args.stages.split(",")
+        if unknown := set(wanted) - set(names):
+            raise SystemExit(f"--stages: unknown {sorted(unknown)} (choose from {sorted(names)})")
+        names = {k: v for k, v in names.items() if k in wanted}
     print(f"{'stage':<40}{'GFLOP':>8}{'fp32 s':>9}{'bf16 s':>9}{'speed-up':>9}{'fp32 util':>11}{'bf16 util':>11}")
     results = {}
     for key, label in names.items():
@@ -214,6 +225,8 @@ def main() -> None:
         results[key] = (flops, secs, util)
         print(f"{label:<40}{flops / 1e9:>8.2f}{secs['fp32']:>9.4f}{secs['bf16']:>9.4f}"
               f"{secs['fp32'] / secs['bf16']:>8.2f}x{util['fp32']:>10.1%}{util['bf16']:>11.1%}")
+    if "base" not in results:
+        return
     default = resolve_precision("auto")
     flops, secs, util = results["base"]
     print(f"base training step at the default precision ({default}): {util[default]:.1%} of the {default} "
