@@ -3,8 +3,8 @@
     python benchmarks/fusion_ceiling.py --data data/demo --localizer runs/demo/runs/multiview \
         [--split test] [--episodes 600] [--prompt P+B+L]
 
-The second view is the fixed-2 baseline's (views 3 and 4: fixed 4's) (the same seeded permutation, no visibility
-filter).  Rows, each a mean IoU on the same episodes with its paired difference to the
+Views 2, 3 and 4 are those of the fixed-k baselines (one seeded permutation for every k, no
+visibility filter).  Rows, each a mean IoU on the same episodes with its paired difference to the
 first view alone (95% interval, clustered by scene):
 - ``1 view``: Q_1 decoded (the multi-view model at one view);
 - ``2 views, the model``: Attn_mv's update with the second view (what ``fixed 2`` scores);

@@ -33,19 +33,19 @@ class SatelliteEmbeddingCache:
         return len(self._store)
 
     def get(self, keys: Sequence[Hashable], images: torch.Tensor) -> torch.Tensor:
-        missing = sorted({i for i, k in enumerate(keys) if k not in self._store})
+        first_row: dict[Hashable, int] = {}  # each missing key's first row: a repeated key is computed once
+        for i, k in enumerate(keys):
+            if k not in self._store:
+                first_row.setdefault(k, i)
         fresh: dict[Hashable, torch.Tensor] = {}
-        if missing:
-            # one image per key: a repeated key is computed once
-            first = {keys[i]: i for i in reversed(missing)}
-            rows = sorted(first.values())
+        if first_row:
             # kept (e, N) as the body makes them: the (B, N, e) result must have the body's
             # strides, since a Linear over another memory layout rounds differently in bf16
-            emb = self.encoder.reid_embeddings(images[rows]).float().transpose(1, 2)
-            self.computed += len(rows)
-            for row, e in zip(rows, emb, strict=True):
-                fresh[keys[row]] = e
+            emb = self.encoder.reid_embeddings(images[list(first_row.values())]).float().transpose(1, 2)
+            self.computed += len(first_row)
+            for k, e in zip(first_row, emb, strict=True):
+                fresh[k] = e
                 if self._bytes + e.nbytes <= self.max_bytes:
-                    self._store[keys[row]] = e.clone()
+                    self._store[k] = e.clone()
                     self._bytes += e.nbytes
         return torch.stack([fresh[k] if k in fresh else self._store[k] for k in keys]).transpose(1, 2)
