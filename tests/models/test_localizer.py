@@ -4,6 +4,8 @@ import torch
 
 from activegeo.models.blocks import masked_mean, top_box
 
+from activegeo.models.localizer import build_localizer
+
 from .helpers import random_prompt, tiny_localizer
 
 
@@ -156,3 +158,23 @@ def test_satellite_log_prior_zeros_change_nothing_and_a_sharp_prior_moves_the_ce
     sharp = loc.decode(q, pad, sat, sat_log_prior=prior)
     assert (sharp["sat_attn"].argmax(1) == cell).all()
     assert torch.allclose(torch.softmax(sharp["sat_attn"], 1)[:, cell], torch.ones(3))
+
+
+def test_a_closed_view_gate_answers_every_step_as_the_first_and_an_open_one_does_not():
+    loc = tiny_localizer()
+    assert "mv_gate" not in loc.config  # an ungated model's config stays as before the gate
+    loc.enable_mv_gate()
+    assert loc.config["mv_gate"] and torch.equal(loc.mv_gate.detach(), torch.zeros(2))
+    sat, views = _inputs(loc)
+    prompt, mask = random_prompt(3), torch.ones(3, 3, dtype=torch.bool)
+    with torch.no_grad():
+        outs = loc(sat, views, mask, prompt)
+        for out in outs[1:]:
+            assert torch.equal(out["pred_boxes"], outs[0]["pred_boxes"])
+        loc.mv_gate.fill_(0.1)  # tanh(10 * 0.1) = 0.76 of Attn_mv's update
+        opened = loc(sat, views, mask, prompt)
+    assert torch.equal(opened[0]["pred_boxes"], outs[0]["pred_boxes"])
+    assert not torch.allclose(opened[1]["pred_boxes"], outs[0]["pred_boxes"])
+    # the gate rebuilds from the config (a stage-1 checkpoint of a gated model)
+    rebuilt = build_localizer(**loc.config)
+    assert rebuilt.mv_gate is not None and set(rebuilt.state_dict()) == set(loc.state_dict())

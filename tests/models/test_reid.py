@@ -84,6 +84,20 @@ def test_localizer_with_dual_backbone_carries_a_target_slot():
     assert loc.state_embedding(q2, pad, out).shape == (3, 23)
 
 
+def test_a_closed_view_gate_leaves_the_query_and_the_target_slot_as_they_were():
+    loc = _dual_localizer()
+    loc.enable_mv_gate()
+    views = loc.encode_views(torch.rand(3, 3, 40, 40))
+    tokens, pad = torch.randn(3, 2, 16), torch.tensor([[False, False], [False, True], [False, False]])
+    with torch.no_grad():
+        q1 = loc.init_query(tokens, pad, views)
+        assert torch.equal(loc.update_query(q1, pad, views), q1)
+        loc.mv_gate.copy_(torch.tensor([0.0, 0.1]))  # only the slot's update opens
+        q2 = loc.update_query(q1, pad, views)
+    assert torch.equal(q2[:, :2], q1[:, :2])
+    assert torch.all(q2[:, 2, :8].norm(dim=1) > 1.0)  # a fraction of the found embedding joined
+
+
 def test_the_target_slot_scores_the_satellite_cell_that_matches_it():
     loc = _dual_localizer()
     with torch.no_grad():

@@ -1,3 +1,4 @@
+import dataclasses
 import random
 
 import numpy as np
@@ -7,9 +8,11 @@ import torch
 from activegeo.train.common import (
     check_finite,
     load_training_state,
+    run_key,
     save_training_state,
     warmup_cosine,
 )
+from activegeo.train.localizer import preset
 from activegeo.utils.errors import UserError
 
 
@@ -50,3 +53,10 @@ def test_non_finite_loss_names_the_step(tmp_path):
     check_finite(torch.tensor(1.0), 3, tmp_path)
     with pytest.raises(UserError, match="at step 12"):
         check_finite(torch.tensor(float("nan")), 12, tmp_path)
+
+
+def test_a_switch_added_later_stays_out_of_the_key_at_its_default():
+    plain = preset("tiny", "multiview")
+    assert "mv_gate" not in run_key(plain)["settings"]  # runs made before the gate stay valid
+    gated = run_key(dataclasses.replace(plain, mv_gate=True))
+    assert gated["settings"]["mv_gate"] is True and gated["key"] != run_key(plain)["key"]

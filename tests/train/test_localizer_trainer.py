@@ -14,7 +14,7 @@ from safetensors.torch import load_file
 
 import activegeo.train.common as common
 import activegeo.train.localizer as trainer
-from activegeo.models.checkpoint import latest_checkpoint
+from activegeo.models.checkpoint import latest_checkpoint, load_localizer
 from activegeo.train.localizer import preset, train_localizer
 from activegeo.utils.errors import UserError
 
@@ -97,6 +97,17 @@ def test_multiview_starts_attn_mv_as_a_copy_of_attn_init(tiny_dataset, base_run,
         source = "attn_init." if copy_init else "attn_mv."
         for k in (k for k in base if k.startswith("attn_mv.")):
             torch.testing.assert_close(new[k], base[source + k.removeprefix("attn_mv.")], rtol=0, atol=1e-9)
+
+
+def test_multiview_with_a_view_gate_opens_it_and_reloads_it(tiny_dataset, base_run, tmp_path):
+    mv = tmp_path / "mv-gate"
+    train_localizer(_cfg(tiny_dataset, mv, "multiview", init=str(base_run), steps=6, mv_gate=True),
+                    progress=False)
+    gate = _weights(mv)["mv_gate"]
+    assert gate.shape == (2,) and bool((gate != 0).any())  # trained from zero
+    loc, _, _ = load_localizer(latest_checkpoint(mv)[0])
+    assert loc.config["mv_gate"] and torch.equal(loc.mv_gate.detach(), gate)
+    assert "mv_gate" not in _weights(base_run)
 
 
 def test_multiview_needs_init(tiny_dataset, tmp_path):

@@ -47,6 +47,11 @@ from activegeo.models.blocks import (
 from activegeo.models.prompt_encoder import PromptBatch, PromptEncoder
 
 
+# the gate's two numbers are scaled so that stage 1's small learning rate (Adam moves a number by
+# about lr a step) can open it fully within a schedule of a few thousand steps
+MV_GATE_SCALE = 10.0
+
+
 class Localizer(nn.Module):
     """MoPT / ActiveMoPT localizer; see the module docstring and docs/interfaces.md."""
 
@@ -64,6 +69,7 @@ class Localizer(nn.Module):
         sat_grid: tuple[int, int],
         reuse_init_for_mv: bool = False,
         reid_dim: int = 0,
+        mv_gate: bool = False,
     ):
         super().__init__()
         self.uav_encoder, self.sat_encoder, self.prompt_encoder = uav_encoder, sat_encoder, prompt_encoder
@@ -79,6 +85,9 @@ class Localizer(nn.Module):
             self.reid_sat_weight = nn.Parameter(torch.tensor(1.0))
         self.attn_init = CrossBlock(d, heads, ffn)
         self.attn_mv = CrossBlock(d, heads, ffn)
+        self.mv_gate = None
+        if mv_gate:
+            self.enable_mv_gate()
         self.attn_sat = CrossBlock(d, heads, ffn)
         self.heat_q, self.heat_s = nn.Linear(d, d), nn.Linear(d, d)
         self.query_embed = nn.Parameter(torch.randn(num_queries, d) * 0.1)
@@ -92,6 +101,20 @@ class Localizer(nn.Module):
         gh, gw = self.sat_grid
         ys, xs = torch.meshgrid((torch.arange(gh) + 0.5) / gh, (torch.arange(gw) + 0.5) / gw, indexing="ij")
         self.register_buffer("cell_centres", torch.stack([xs, ys], -1).view(-1, 2), persistent=False)
+
+    def enable_mv_gate(self) -> None:
+        """Gate every later view's update (ours): ``Q_t = Q_{t-1} + a_q (Attn_mv(Q_{t-1}, F_t) -
+        Q_{t-1})`` and the target slot's ``+ a_s * found``, ``a = tanh(MV_GATE_SCALE * g)`` with
+        ``g = 0`` at first, so a localizer just given its gate answers every number of views
+        exactly as with one; stage 1 opens it only as far as later views help its loss."""
+        if self.mv_gate is None:
+            self.mv_gate = nn.Parameter(torch.zeros(2))
+            if hasattr(self, "config"):
+                self.config = {**self.config, "mv_gate": True}
+
+    def gate_opening(self, i: int) -> torch.Tensor:
+        """How far the gate lets a later view move the query (i = 0) or the target slot (1): 0..1."""
+        return torch.tanh(MV_GATE_SCALE * self.mv_gate[i].float())
 
     # --- encoders --------------------------------------------------------------------
     def encode_views(self, images: torch.Tensor) -> torch.Tensor:
@@ -169,9 +192,13 @@ class Localizer(nn.Module):
             match = torch.log_softmax(self._match(emb, target), dim=-1)  # (B, N)
             bias = self.reid_view_weight * match
             found = F.normalize((match.exp()[:, None, :] @ emb.float())[:, 0], dim=-1)
+            if self.mv_gate is not None:
+                found = self.gate_opening(1) * found
             acc = q[:, prompt_pad.shape[1], : self.reid_dim].float() + found
         out = block(qp, view, need_weights=need_weights, bias=bias)
         q_new, weights = out if need_weights else (out, None)
+        if self.mv_gate is not None:
+            q_new = qp + self.gate_opening(0).to(q_new.dtype) * (q_new - qp)
         q_new = q_new.masked_fill(prompt_pad[..., None], 0.0)
         if emb is not None:
             q_new = self._with_slot(q_new, acc)
@@ -346,7 +373,12 @@ DEFAULTS: dict = {
 
 def build_localizer(**numbers) -> Localizer:
     """Build a :class:`Localizer` from plain numbers (see :data:`DEFAULTS`); the resolved
-    numbers are kept as ``loc.config`` so a checkpoint can rebuild the same model."""
+    numbers are kept as ``loc.config`` so a checkpoint can rebuild the same model.
+
+    ``mv_gate=True`` (not a default: stage 1 adds the gate, :meth:`Localizer.enable_mv_gate`)
+    rebuilds a gated model; the configs of ungated ones do not mention it."""
+    numbers = dict(numbers)
+    mv_gate = bool(numbers.pop("mv_gate", False))
     unknown = set(numbers) - set(DEFAULTS)
     if unknown:
         raise TypeError(f"unknown localizer settings: {sorted(unknown)}")
@@ -364,6 +396,7 @@ def build_localizer(**numbers) -> Localizer:
     loc = Localizer(uav, sat, prompt, d=d, heads=cfg["heads"], ffn=cfg["ffn"],
                     num_queries=cfg["num_queries"], decoder_layers=cfg["decoder_layers"],
                     sat_grid=sat.grid(cfg["sat_px"]), reuse_init_for_mv=cfg["reuse_init_for_mv"],
-                    reid_dim=cfg["reid_dim"] if cfg["image_backbone"] == "dual" else 0)
-    loc.config = cfg
+                    reid_dim=cfg["reid_dim"] if cfg["image_backbone"] == "dual" else 0,
+                    mv_gate=mv_gate)
+    loc.config = {**cfg, "mv_gate": True} if mv_gate else cfg
     return loc

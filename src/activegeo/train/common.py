@@ -35,7 +35,7 @@ from activegeo.models.checkpoint import (
     model_dir,
 )
 from activegeo.policy.checkpoint import BEST_DIR
-from activegeo.utils.config import NOT_KEYED, describe_difference, jsonable, path_kind, settings_key
+from activegeo.utils.config import KEYED_WHEN_SET, NOT_KEYED, describe_difference, jsonable, path_kind, settings_key
 from activegeo.utils.errors import UserError
 from activegeo.utils.io import atomic_path, atomic_write_json, read_json, sha256_file
 from activegeo.utils.precision import resolve_precision
@@ -194,13 +194,15 @@ def input_identity(path: str | Path) -> str:
 
 
 def run_key(cfg) -> dict:
-    """``{"key", "settings"}`` of a run: its settings dataclass without the output folder and
-    the fields of :data:`~activegeo.utils.config.NOT_KEYED`, every input path replaced by
-    :func:`input_identity` of what it holds."""
+    """``{"key", "settings"}`` of a run: its settings dataclass without the output folder, the
+    fields of :data:`~activegeo.utils.config.NOT_KEYED` and those of ``KEYED_WHEN_SET`` at their
+    default, every input path replaced by :func:`input_identity` of what it holds."""
     settings = {}
     for f in dataclasses.fields(cfg):
         value = getattr(cfg, f.name)
         if f.name in NOT_KEYED or path_kind(f) == "output":
+            continue
+        if f.name in KEYED_WHEN_SET and value == KEYED_WHEN_SET[f.name]:
             continue
         if f.name == "precision":  # what the run computes in: auto resolves by the hardware
             value = resolve_precision(value, "cuda" if torch.cuda.is_available() else "cpu")
@@ -300,12 +302,15 @@ def training_loop(run_dir: Path, ctx: DistContext, start: int, total: int, desc:
         logger.close()
 
 
-def log_step(logger, bar, ctx, sched, terms: dict, grad_norm, step: int, start: int, t0: float) -> None:
-    """Log one optimizer step's losses (mean over ranks), lr, grad norm and steps/s since
-    ``start`` (at wall time ``t0``); show the loss on the progress bar."""
+def log_step(logger, bar, ctx, sched, terms: dict, grad_norm, step: int, start: int, t0: float,
+             charts: dict | None = None) -> None:
+    """Log one optimizer step's losses (mean over ranks), lr, grad norm, steps/s since
+    ``start`` (at wall time ``t0``) and ``charts`` (name -> float, the same on every rank);
+    show the loss on the progress bar."""
     scalars = {f"losses/{k}": ctx.all_reduce_mean(v.detach()).item() for k, v in terms.items()}
     scalars |= {"charts/lr": sched.get_last_lr()[0], "charts/grad_norm": float(grad_norm),
                 "charts/steps_per_s": (step + 1 - start) / max(1e-9, time.time() - t0)}
+    scalars |= {f"charts/{k}": v for k, v in (charts or {}).items()}
     logger.log(step + 1, scalars)
     bar.set_postfix(loss=f"{scalars['losses/loss']:.3f}")
 

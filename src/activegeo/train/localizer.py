@@ -107,6 +107,9 @@ class LocalizerTrainConfig:
     mv_from_init: bool = True
     """Stage multiview starts Attn_mv as a copy of the trained Attn_init (it already knows how
     to read a view) instead of the base's untrained Attn_mv."""
+    mv_gate: bool = False
+    """Stage multiview: gate each later view's update, closed at the start (ours; see
+    ``Localizer.enable_mv_gate``): before training, more views answer exactly as one."""
     max_scenes: int | None = None
     """Stage multiview: train on at most this many training scenes (bounds the feature cache)."""
     aux_ground: float = 1.0
@@ -188,6 +191,8 @@ def _build_or_resume(cfg: LocalizerTrainConfig, train: GeoDataset, found: tuple[
                         "needs a MoPT run", cfg.init)
     if cfg.mv_from_init:
         loc.attn_mv.load_state_dict(loc.attn_init.state_dict())
+    if cfg.mv_gate:
+        loc.enable_mv_gate()
     return loc, tok, None
 
 
@@ -372,13 +377,20 @@ def train_localizer(cfg: LocalizerTrainConfig, ctx: DistContext | None = None, p
                 terms = _multiview_step(cfg, loc, samples, tok, cache, step, ctx, precision)
             grad_norm = optimizer_step(terms["loss"], params, opt, sched, cfg.grad_clip, ctx, step, run)
             if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps:
-                log_step(logger, bar, ctx, sched, terms, grad_norm, step, start, t0)
+                log_step(logger, bar, ctx, sched, terms, grad_norm, step, start, t0, _gate_charts(loc))
             if (step + 1) % cfg.checkpoint_every == 0 or step + 1 == cfg.steps:
                 _save(run, step + 1, loc, tok, opt, sched, ctx, done=step + 1 == cfg.steps)
     if start >= cfg.steps and ctx.is_main:  # resumed a run whose last checkpoint was the final step
         publish_checkpoint(run, start, done=True)
     ctx.barrier()
     return run
+
+
+def _gate_charts(loc) -> dict:
+    """How far a gated localizer lets later views move the query and the target slot (0..1)."""
+    if getattr(loc, "mv_gate", None) is None:
+        return {}
+    return {"mv_gate_query": loc.gate_opening(0).item(), "mv_gate_slot": loc.gate_opening(1).item()}
 
 
 def _save(run: Path, step: int, loc, tok, opt, sched, ctx: DistContext, done: bool) -> None:
