@@ -56,13 +56,18 @@ def test_reproduce_a_table_reuses_the_demo_runs(demo_dir, capsys):
 def test_reproduce_table_1a_trains_and_evaluates_the_four_baselines(demo_dir):
     assert main(["reproduce", "--table", "1a", "--preset", "tiny", "--out", str(demo_dir), "--no-progress"]) == 0
     text = (demo_dir / "tables" / "1a.md").read_text()
-    for label in ("DetGeo-style", "OCGNet-style", "ReCOT-style (6 steps)", "TROGeo-style", "MoPT", "ActiveMoPT"):
+    for label in ("DetGeo-style", "OCGNet-style", "ReCOT-style (6 steps)", "TROGeo-style",
+                  "MoPT without the pose prior", "MoPT", "ActiveMoPT"):
         assert f"| {label} |" in text
     assert "0.327 / 0.483 / 0.321 (1.000)" in text  # the paper's DetGeo row
     rows = json.loads((demo_dir / "tables" / "1a.json").read_text())["rows"]
-    assert len(rows) == 12 and {r["prompt"] for r in rows} == {"P"}
-    assert [r["split"] for r in rows] == ["test", "zeroshot"] * 6
-    assert all(r["avg_views"] == 1.0 for r in rows[:10])  # baselines and MoPT are passive
+    assert len(rows) == 14 and {r["prompt"] for r in rows} == {"P"}
+    assert [r["split"] for r in rows] == ["test", "zeroshot"] * 7
+    assert all(r["avg_views"] == 1.0 for r in rows[:12])  # baselines and MoPT are passive
+    # the baselines and the like-for-like MoPT row run without the pose prior, MoPT with it
+    configs = [json.loads((demo_dir / "eval" / name / "eval_config.json").read_text())
+               for name in ("test-P-baseline-detgeo", "test-P-passive-noprior", "test-P-passive")]
+    assert [c.get("pose_prior", False) for c in configs] == [False, False, True]
     for arch in ("detgeo", "ocgnet", "recot", "trogeo"):
         cfg = json.loads((demo_dir / "runs" / f"baseline-{arch}" / "train_config.json").read_text())
         facts = json.loads((demo_dir / "runs" / f"baseline-{arch}" / "run.json").read_text())

@@ -86,13 +86,16 @@ class Workspace:
 
     def __init__(self, out: str | Path, preset: str, seed: int = 0, workers: int = 2,
                  log: StageLog | None = None, progress: bool = True, data: str | Path | None = None,
-                 reid: bool = True):
+                 reid: bool = True, pose_prior: bool = True):
         """``data``: the dataset folder when it is not ``OUT/data`` (the seeds table trains
         every seed on the first seed's data).  ``reid``: MoPT localizers use the view-robust
         encoder (ours: ``image_backbone=dual`` with this workspace's encoder run, and the
-        re-identification auxiliary in stage multiview); False = the paper's plain encoder."""
+        re-identification auxiliary in stage multiview); False = the paper's plain encoder.
+        ``pose_prior``: the episodes of the oracle, SFT's and GRPO's selection, GRPO's rollouts
+        and the evaluations add each prompt's pose prior to the satellite map (ours,
+        :mod:`activegeo.geometry.pose_prior`); False = the paper's localizer alone."""
         self.out, self.preset, self.seed, self.workers = Path(out), preset, seed, workers
-        self.reid = reid
+        self.reid, self.pose_prior = reid, pose_prior
         self._data = Path(data) if data is not None else self.out / "data"
         self.log = log or StageLog()
         self.progress = progress
@@ -191,7 +194,7 @@ class Workspace:
 
         cfg = dataclasses.replace(preset(self.preset), localizer=str(self.run_path(localizer)),
                                   data=str(self.data), out=str(self.run_path(name)), seed=self.seed,
-                                  **overrides)
+                                  **{"pose_prior": self.pose_prior, **overrides})
         run = Path(cfg.out)
         done = self._matches(f"oracle {name}", run, run_key(cfg)) and (run / META_FILE).is_file()
         self.log.run(f"oracle {name}", done, lambda: run_oracle(cfg, progress=self.progress))
@@ -202,7 +205,8 @@ class Workspace:
 
         cfg = dataclasses.replace(preset(self.preset), oracle=str(self.run_path(oracle)),
                                   localizer=str(self.run_path(localizer)), data=str(self.data),
-                                  out=str(self.run_path(name)), seed=self.seed, resume=True, **overrides)
+                                  out=str(self.run_path(name)), seed=self.seed, resume=True,
+                                  **{"pose_prior": self.pose_prior, **overrides})
         return self._train(f"sft {name}", cfg, train_sft)
 
     def grpo(self, name: str, sft: str, localizer: str, **overrides) -> Path:
@@ -210,15 +214,17 @@ class Workspace:
 
         cfg = dataclasses.replace(preset(self.preset), sft=str(self.run_path(sft)),
                                   localizer=str(self.run_path(localizer)), data=str(self.data),
-                                  out=str(self.run_path(name)), seed=self.seed, resume=True, **overrides)
+                                  out=str(self.run_path(name)), seed=self.seed, resume=True,
+                                  **{"pose_prior": self.pose_prior, **overrides})
         return self._train(f"grpo {name}", cfg, train_grpo)
 
     def evaluate(self, name: str, localizer: str, policy: str, split: str, prompt: str,
                  k: str | int = 2, label: str | None = None, extra: dict | None = None,
-                 max_episodes: int | None = None) -> dict:
+                 max_episodes: int | None = None, pose_prior: bool | None = None) -> dict:
         """Evaluate (or reuse) ``policy`` -> its metrics.json contents plus ``name``.
 
-        ``policy`` is a built-in name or the name of a policy run of this workspace.
+        ``policy`` is a built-in name or the name of a policy run of this workspace;
+        ``pose_prior`` None = the workspace's.
         """
         from activegeo.data.dataset import GeoDataset
         from activegeo.eval.policies import BUILTIN, make_policy
@@ -229,13 +235,15 @@ class Workspace:
 
         out = self.eval_path(name)
         limit = max_episodes or EVAL_EPISODES.get(self.preset, {}).get(split)
+        prior = self.pose_prior if pose_prior is None else pose_prior
         # what the numbers depend on (the label and extra columns are presentation)
         key = settings_key({"split": split, "prompt": prompt, "seed": self.seed, "max_episodes": limit,
                             "data": input_identity(self.data),
                             "localizer": input_identity(self.run_path(localizer)),
                             "policy": policy if policy in BUILTIN else input_identity(self.run_path(policy)),
                             "k": str(k) if policy == "fixed-k" else None,
-                            "precision": resolve_precision("auto", "cpu")})  # evaluations load on the CPU
+                            "precision": resolve_precision("auto", "cpu"),  # evaluations load on the CPU
+                            **({"pose_prior": True} if prior else {})})
         if self._matches(f"eval {name}", out, key) and (out / "metrics.json").is_file():
             self.log.run(f"eval {name}", True, lambda: None)
             return {**read_json(out / "metrics.json"), "name": name}
@@ -257,10 +265,10 @@ class Workspace:
             engine_policy, desc = make_policy(pol, loc, tok, self.data, k, self.seed, prompt)
             t0 = time.time()
             metrics, records = evaluate(loc, tok, ds, engine_policy, prompt, cache=self._caches[cache_key],
-                                        max_episodes=limit, precision=precision)
+                                        max_episodes=limit, precision=precision, pose_prior=prior)
             config = {"split": split, "prompt": prompt, "localizer": str(self.run_path(localizer)),
                       "data": str(self.data), "seed": self.seed, "max_episodes": limit,
-                      "precision_resolved": precision, **desc}
+                      "precision_resolved": precision, **({"pose_prior": True} if prior else {}), **desc}
             metrics = {"split": split, "prompt": prompt, **desc, "label": label or name, **(extra or {}),
                        **metrics, "seconds": round(time.time() - t0, 2)}
             write_results(out, metrics, records, config)

@@ -51,6 +51,9 @@ def _m(row: dict) -> str:
     return f"{row['miou']:.3f} / {row['acc25']:.3f} / {row['acc50']:.3f} ({row['avg_views']:.2f})"
 
 
+NO_PRIOR_MOPT = "MoPT without the pose prior"
+
+
 def _p(t) -> str:
     return "—" if t is None else f"{_fmt(t[0])} / {_fmt(t[1])} / {_fmt(t[2])} ({t[3]:.3f})"
 
@@ -104,14 +107,20 @@ class Tables:
         lines = ["| method | ours test | paper MoP-UAV | ours zero-shot | paper ActiveGeo-858 |",
                  "|---|---|---|---|---|"]
         table = []  # (label, test row, zero-shot row)
+        # the baselines' decoders have no satellite map to add the pose prior to: they and a
+        # MoPT row without it are the like-for-like comparison
         for arch, label in BASELINE_LABELS.items():
             table.append((label, *(ws.evaluate(f"{split}-P-baseline-{arch}", runs[label].name, "passive", split,
-                                               "P", label=label) for split in ("test", "zeroshot"))))
+                                               "P", label=label, pose_prior=False) for split in ("test", "zeroshot"))))
+        if ws.pose_prior:
+            table.append((NO_PRIOR_MOPT, *(ws.evaluate(f"{split}-P-passive-noprior", "base", "passive", split, "P",
+                                                       label=NO_PRIOR_MOPT, pose_prior=False)
+                                           for split in ("test", "zeroshot"))))
         (mopt_t, active_t), (mopt_z, active_z) = (self.passive_active("P", s, grpo) for s in ("test", "zeroshot"))
         table += [("MoPT", mopt_t, mopt_z), ("ActiveMoPT", active_t, active_z)]
         rows = []
         for label, t, z in table:
-            paper_t, paper_z = PAPER["1a"][label]
+            paper_t, paper_z = PAPER["1a"].get(label, (None, None))
             lines.append(f"| {label} | {_m(t)} | {_p(paper_t)} | {_m(z)} | {_p(paper_z)} |")
             rows += [t, z]
         steps = {k: preset(ws.preset, k).steps for k in ("baseline", "single")}

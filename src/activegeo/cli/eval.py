@@ -43,11 +43,11 @@ def _run(args: argparse.Namespace) -> int:
     cache = FeatureCache(loc, ds, device, disk_dir=cfg.cache_dir, max_in_memory=cfg.max_cached_scenes,
                          precision=precision)
     metrics, records = evaluate(loc, tok, ds, policy, cfg.prompt, cache=cache, batch_size=cfg.batch_size,
-                                max_episodes=cfg.max_episodes, precision=precision)
+                                max_episodes=cfg.max_episodes, precision=precision, pose_prior=cfg.pose_prior)
     config = {"split": cfg.split, "prompt": cfg.prompt, "localizer": cfg.localizer,
               "data": cfg.data, "seed": cfg.seed, "batch_size": cfg.batch_size,
               "precision": cfg.precision, "precision_resolved": precision,
-              "max_episodes": cfg.max_episodes, **desc}
+              "max_episodes": cfg.max_episodes, **({"pose_prior": True} if cfg.pose_prior else {}), **desc}
     metrics = {"split": cfg.split, "prompt": cfg.prompt, **desc, **metrics,
                "seconds": round(time.time() - t0, 2)}
     path = write_results(Path(cfg.out), metrics, records, config)

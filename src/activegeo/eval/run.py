@@ -15,10 +15,12 @@ import torch
 
 from activegeo.data.dataset import Episode, GeoDataset
 from activegeo.eval.metrics import clustered_se, degrees_flown, summarize, view_histograms
+from activegeo.geometry.pose_prior import pose_prior_for
 from activegeo.models.feature_cache import FeatureCache
 from activegeo.models.prompt_encoder import PromptBatch, make_prompt_batch, parse_prompt_spec
 from activegeo.rollout.engine import EpisodeRecord, EpisodeSpec, run_episodes
 from activegeo.utils.config import input_path, output_path
+from activegeo.utils.errors import UserError
 from activegeo.utils.io import atomic_write_json, atomic_write_jsonl
 from activegeo.utils.precision import resolve_precision
 
@@ -55,6 +57,11 @@ class EvalConfig:
     """Scenes kept in memory at once (least recently used go to cache_dir or are re-encoded)."""
     precision: str = "auto"
     """The localizer's forward precision: fp32, bf16 or auto (bf16 where the hardware has fast bf16)."""
+    pose_prior: bool = False
+    """Add the prompt's pose prior to the satellite map (ours, needs a manifest with camera poses):
+    where the prompt's pixel of the initial view can lie on the satellite (geometry.pose_prior)."""
+
+
 ZEROSHOT_PROMPTS = ("P", "B", "P+B")
 
 
@@ -91,7 +98,7 @@ def miou_by_step(records: Sequence[EpisodeRecord], max_steps: int = 7) -> list[f
 def evaluate(loc, tokenizer, ds: GeoDataset, policy, prompt: str = "P+B+L",
              cache: FeatureCache | None = None, batch_size: int = 256,
              max_episodes: int | None = None, episodes: Sequence[Episode] | None = None,
-             precision: str = "auto"):
+             precision: str = "auto", pose_prior: bool = False):
     """Run ``policy`` on the episodes of ``ds`` -> (metrics dict, records); each record holds
     its ``target``, ``gt_box`` (xyxy satellite pixels) and the ``prompt`` parts it used.
 
@@ -101,7 +108,9 @@ def evaluate(loc, tokenizer, ds: GeoDataset, policy, prompt: str = "P+B+L",
     ``stop_reasons`` (counts), and ``avg_flown_deg`` (mean degrees flown around the scene
     centre, what GRPO's movement cost charges) when the dataset knows its viewpoint grid.
     ``precision``: the localizer's forward precision (``auto``, ``fp32``, ``bf16``; see
-    :mod:`activegeo.utils.precision`), also that of a cache made here.
+    :mod:`activegeo.utils.precision`), also that of a cache made here.  ``pose_prior``: every
+    decode adds the prompt's :class:`~activegeo.geometry.pose_prior.PosePrior` (its point, else
+    its box centre, in the initial view); UserError when the dataset records no camera poses.
     """
     parse_prompt_spec(prompt)
     device = next(loc.parameters()).device
@@ -112,9 +121,10 @@ def evaluate(loc, tokenizer, ds: GeoDataset, policy, prompt: str = "P+B+L",
     specs = episode_specs(ds, eps)
     batch = prompt_batch(ds, eps, tokenizer, prompt)
     sat_px = int(ds.load_satellite(eps[0].scene).shape[1])
+    prior = prompt_pose_prior(ds, loc, eps, batch) if pose_prior else None
     with torch.no_grad():
         records = run_episodes(loc, cache, specs, batch, policy, sat_px, batch_size=batch_size,
-                               precision=precision)
+                               precision=precision, sat_log_prior=prior)
     for rec, parts in zip(records, batch.parts(), strict=True):
         rec.prompt = parts
     metrics = summarize([r.final_iou for r in records], [r.num_views for r in records])
@@ -129,6 +139,17 @@ def evaluate(loc, tokenizer, ds: GeoDataset, policy, prompt: str = "P+B+L",
     if ds.grid is not None:
         metrics["avg_flown_deg"] = float(degrees_flown([r.views for r in records], ds.grid.angle_between_deg()).mean())
     return metrics, records
+
+
+def prompt_pose_prior(ds: GeoDataset, loc, episodes: Sequence[Episode], prompt: PromptBatch) -> torch.Tensor:
+    """(len(episodes), Ns) log-prior over the localizer's satellite cells from each prompt's
+    place in its initial view and that view's camera pose."""
+    try:
+        prior = pose_prior_for(ds, loc.sat_grid)
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+    views = torch.tensor([e.initial_view for e in episodes])
+    return prior.log_prior(views, prompt.location())
 
 
 def write_results(out: str | Path, metrics: dict, records: Sequence[EpisodeRecord], config: dict) -> Path:

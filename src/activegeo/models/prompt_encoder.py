@@ -48,6 +48,13 @@ class PromptBatch:
         flags = torch.stack([self.has_point, self.has_box, self.has_text], dim=1).tolist()
         return ["+".join(p for p, on in zip(PROMPT_PARTS, row, strict=True) if on) for row in flags]
 
+    def location(self) -> torch.Tensor:
+        """(B, 2) normalized UAV xy of where each prompt puts the target: its point, else its
+        box centre, else NaN (a text alone says no place in the image)."""
+        centre = (self.box[:, :2] + self.box[:, 2:]) / 2
+        nan = torch.full_like(centre, float("nan"))
+        return torch.where(self.has_point[:, None], self.point, torch.where(self.has_box[:, None], centre, nan))
+
     def take(self, index: torch.Tensor) -> PromptBatch:
         """Rows ``index`` (long (K,) or bool (B,)) as a new batch; repeats allowed."""
         return PromptBatch(**{f.name: getattr(self, f.name)[index] for f in fields(self)})

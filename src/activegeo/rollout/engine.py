@@ -51,7 +51,9 @@ class EpisodeBatch:
 
     ``prompt_tokens`` (B, P, d) and ``prompt_pad`` (B, P) come from ``loc.encode_prompt``;
     ``cache.get(scene)`` gives the frozen features.  Everything runs under ``no_grad``: the
-    localizer is frozen whenever the engine runs.
+    localizer is frozen whenever the engine runs.  ``sat_log_prior`` (B, Ns): log-weights over
+    satellite cells from outside the localizer (e.g. :class:`~activegeo.geometry.pose_prior.PosePrior`
+    of the prompt), added to every decode of the row's map (``Localizer.decode``).
     """
 
     def __init__(
@@ -65,6 +67,7 @@ class EpisodeBatch:
         max_obs: int = MAX_OBSERVATIONS,
         lookahead_chunk: int = 2048,
         precision: str = "fp32",
+        sat_log_prior: torch.Tensor | None = None,
     ):
         self.loc, self.cache = localizer, cache
         self.precision = precision
@@ -79,6 +82,7 @@ class EpisodeBatch:
         B, M = len(self.episodes), self.available.shape[1]
         self.num_views = M
         self.pad = prompt_pad.to(dev)
+        self.prior = None if sat_log_prior is None else sat_log_prior.float().to(dev)
         self.observed = torch.zeros(B, M, dtype=torch.bool, device=dev)
         self.n_obs = torch.zeros(B, dtype=torch.long, device=dev)
         self.live = torch.ones(B, dtype=torch.bool, device=dev)
@@ -99,17 +103,20 @@ class EpisodeBatch:
             self._decode(rows, init, first=True)
 
     def restart(self, rows: torch.Tensor, episodes: Sequence[EpisodeSpec], prompt_tokens: torch.Tensor,
-                prompt_pad: torch.Tensor) -> None:
+                prompt_pad: torch.Tensor, sat_log_prior: torch.Tensor | None = None) -> None:
         """Start new ``episodes`` in ``rows`` (R,) long, e.g. finished ones (a vector env's
         reset): their history, query and record start over; the other rows are untouched.
 
         ``prompt_tokens`` (R, P', d), ``prompt_pad`` (R, P') from ``loc.encode_prompt``; a
-        width P' that differs from the batch's is padded (padding tokens change nothing)."""
+        width P' that differs from the batch's is padded (padding tokens change nothing).
+        ``sat_log_prior`` (R, Ns): the new rows' prior, for a batch made with one."""
         if len(rows) == 0:
             return
         episodes = list(episodes)
         if self.has_gt and any(e.gt_box is None for e in episodes):
             raise ValueError("this batch has ground truth: restarted episodes need gt_box too")
+        if (sat_log_prior is None) != (self.prior is None):
+            raise ValueError("restarted episodes need a sat_log_prior exactly when the batch has one")
         init = self._initial_views(episodes)
         for r, e in zip(rows.tolist(), episodes, strict=True):
             self.episodes[r] = e
@@ -127,6 +134,8 @@ class EpisodeBatch:
         self.n_obs[rows] = 0
         self.live[rows] = True
         self.pad[rows] = pad
+        if self.prior is not None:
+            self.prior[rows] = sat_log_prior.float().to(dev)
         with torch.no_grad(), self._amp():
             self.Q[rows] = self.loc.init_query(tokens, pad, self._view_tokens(rows, init)).float()
             self._decode(rows, init)
@@ -165,6 +174,11 @@ class EpisodeBatch:
             [self.views[s][v - 1] for s, v in zip(self.scene_idx[rows].tolist(), view_ids.tolist(), strict=True)]
         )
 
+    def _prior(self, rows: torch.Tensor) -> dict:
+        """``decode``'s prior argument for ``rows``; none without a prior (the passive
+        baselines' decoders take no prior)."""
+        return {} if self.prior is None else {"sat_log_prior": self.prior[rows]}
+
     def _boxes_px(self, out: dict) -> tuple[torch.Tensor, torch.Tensor]:
         box, score = top_box(out)
         xyxy = bx.denormalize(bx.cxcywh_to_xyxy(box.double()), self.sat_px, self.sat_px)
@@ -172,7 +186,8 @@ class EpisodeBatch:
 
     def _decode(self, rows: torch.Tensor, view_ids: torch.Tensor, first: bool = False) -> None:
         with self._amp():
-            out = to_fp32(self.loc.decode(self.Q[rows], self.pad[rows], self.sat, sat_index=self.scene_idx[rows]))
+            out = to_fp32(self.loc.decode(self.Q[rows], self.pad[rows], self.sat, sat_index=self.scene_idx[rows],
+                                          **self._prior(rows)))
         xyxy, score = self._boxes_px(out)
         state = self.loc.state_embedding(self.Q[rows], self.pad[rows], out).detach()
         if first:
@@ -211,7 +226,7 @@ class EpisodeBatch:
                     v = candidates[p[:, 0], p[:, 1]]
                     with self._amp():
                         q = self.loc.update_query(self.Q[r], self.pad[r], self._view_tokens(r, v))
-                        out = to_fp32(self.loc.decode(q, self.pad[r], self.sat[s : s + 1]))
+                        out = to_fp32(self.loc.decode(q, self.pad[r], self.sat[s : s + 1], **self._prior(r)))
                     xyxy, _ = self._boxes_px(out)
                     result[p[:, 0], p[:, 1]] = bx.iou(xyxy, self.gt[r])
         return result
@@ -317,17 +332,20 @@ def run_episodes(
     max_obs: int = MAX_OBSERVATIONS,
     batch_size: int = 256,
     precision: str = "fp32",
+    sat_log_prior: torch.Tensor | None = None,
 ) -> list[EpisodeRecord]:
     """Run ``episodes`` (with ``prompt``, a PromptBatch with one row per episode; rows are
     taken with ``prompt.take``) to the end,
     ``batch_size`` at a time (1 = one episode at a time), and return their records in order.
-    ``precision`` (resolved: fp32, bf16, fp16) is the localizer's forward precision."""
+    ``precision`` (resolved: fp32, bf16, fp16) is the localizer's forward precision;
+    ``sat_log_prior`` (len(episodes), Ns) or None: see :class:`EpisodeBatch`."""
     records: list[EpisodeRecord] = []
     for lo in range(0, len(episodes), batch_size):
         idx = list(range(lo, min(lo + batch_size, len(episodes))))
         with torch.no_grad(), autocast(precision, next(localizer.parameters()).device):
             tokens, pad = localizer.encode_prompt(prompt.take(torch.as_tensor(idx)))
+        prior = None if sat_log_prior is None else sat_log_prior[idx]
         batch = EpisodeBatch(localizer, cache, [episodes[i] for i in idx], tokens.float(), pad, sat_px,
-                             max_obs, precision=precision)
+                             max_obs, precision=precision, sat_log_prior=prior)
         records.extend(batch.run(policy))
     return records

@@ -86,6 +86,9 @@ class OracleConfig:
     """Episodes per resumable chunk (and per engine batch)."""
     precision: str = "auto"
     """The localizer's forward precision: fp32, bf16 or auto (bf16 where the hardware has fast bf16)."""
+    pose_prior: bool = False
+    """Add each prompt's pose prior to the satellite map in every episode (ours; the evaluation
+    must use the same: ``activegeo eval --pose-prior``)."""
 
 
 # the demo's episode bound keeps the policy stages within the demo's ~8 minutes for them
@@ -111,6 +114,18 @@ class EpisodeSet:
     subsets: list[str]
     """The prompt spec of each episode, e.g. ``"B+L"``."""
     sat_px: int
+    sat_log_prior: torch.Tensor | None = None
+    """(len(specs), Ns) each prompt's pose prior (``with_pose_prior``), or None."""
+
+    def with_pose_prior(self, ds: GeoDataset, loc) -> EpisodeSet:
+        """The same episodes with each prompt's pose prior over ``loc``'s satellite cells."""
+        from activegeo.eval.run import prompt_pose_prior
+
+        return dataclasses.replace(self, sat_log_prior=prompt_pose_prior(ds, loc, self.episodes, self.prompt))
+
+    def prior_rows(self, rows) -> torch.Tensor | None:
+        """The prior of episodes ``rows`` (a list or tensor of indices), or None."""
+        return None if self.sat_log_prior is None else self.sat_log_prior[torch.as_tensor(rows)]
 
 
 def select_episodes(ds: GeoDataset, max_episodes: int | None, seed: int) -> list[Episode]:
@@ -258,6 +273,8 @@ def run_oracle(cfg: OracleConfig, ctx: DistContext | None = None, progress: bool
     loc, tok, _ = load_trained_localizer(cfg.localizer, device=ctx.device)
     ds = GeoDataset(cfg.data, cfg.split)
     eset = episode_set(ds, tok, select_episodes(ds, cfg.max_episodes, cfg.seed), cfg.prompt, cfg.seed)
+    if cfg.pose_prior:
+        eset = eset.with_pose_prior(ds, loc)
     precision = resolved["precision_resolved"]
     if ctx.is_main:
         out.mkdir(parents=True, exist_ok=True)
@@ -277,7 +294,8 @@ def run_oracle(cfg: OracleConfig, ctx: DistContext | None = None, progress: bool
             continue
         lo, hi = c * cfg.chunk, min((c + 1) * cfg.chunk, len(eset.specs))
         records = run_episodes(loc, cache, eset.specs[lo:hi], eset.prompt.take(torch.arange(lo, hi)),
-                               oracle, eset.sat_px, cfg.max_obs, batch_size=cfg.chunk, precision=precision)
+                               oracle, eset.sat_px, cfg.max_obs, batch_size=cfg.chunk, precision=precision,
+                               sat_log_prior=eset.prior_rows(range(lo, hi)))
         save_tensors(path, records_to_tensors(records, lo, cfg.max_obs))
     ctx.barrier()
     if ctx.is_main:

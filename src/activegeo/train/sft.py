@@ -101,6 +101,9 @@ class SFTConfig:
     """Seed of the initial weights and the epoch order."""
     precision: str = "auto"
     """The localizer's forward precision: fp32, bf16 or auto (bf16 where the hardware has fast bf16)."""
+    pose_prior: bool = False
+    """Add each prompt's pose prior to the satellite map in every episode (ours; the evaluation
+    must use the same: ``activegeo eval --pose-prior``)."""
     resume: bool = False
 
 
@@ -121,7 +124,8 @@ def preset(name: str) -> SFTConfig:
 
 # --- shared with GRPO --------------------------------------------------------------------
 def closed_loop(loc, tok, ds: GeoDataset, episodes: list[Episode], policy: ActionPolicy, prompt: str,
-                cache: FeatureCache, ctx: DistContext, batch_size: int = 256, precision: str = "fp32") -> dict:
+                cache: FeatureCache, ctx: DistContext, batch_size: int = 256, precision: str = "fp32",
+                pose_prior: bool = False) -> dict:
     """Greedy ``policy`` through :func:`activegeo.eval.run.evaluate` on ``episodes`` ->
     ``{episodes, miou, acc25, acc50, avg_views}``; under torchrun each rank runs every
     world_size-th episode and the sums are all-reduced."""
@@ -132,7 +136,7 @@ def closed_loop(loc, tok, ds: GeoDataset, episodes: list[Episode], policy: Actio
         was_training = policy.training
         policy.eval()
         metrics, _ = evaluate(loc, tok, ds, LearnedPolicy(policy, greedy=True), prompt, cache, batch_size,
-                              episodes=mine, precision=precision)
+                              episodes=mine, precision=precision, pose_prior=pose_prior)
         policy.train(was_training)
         n = metrics["episodes"]
         sums = torch.tensor([metrics[k] * n for k in keys] + [n], dtype=torch.float64)
@@ -242,7 +246,7 @@ def train_sft(cfg: SFTConfig, ctx: DistContext | None = None, progress: bool = T
                 sums += torch.tensor([float(loss.detach()), terms["bce"], terms["ce"]], dtype=torch.float64)
             sums = ctx.all_reduce_mean(sums / steps_per_epoch)
             metrics = closed_loop(loc, tok, val, val_eps, policy, cfg.val_prompt, cache, ctx, cfg.eval_batch,
-                                  precision)
+                                  precision, cfg.pose_prior)
             history.append({"step": epoch + 1, **metrics})
             logger.log(epoch + 1, {"losses/loss": sums[0], "losses/stop_bce": sums[1], "losses/view_ce": sums[2],
                                    "val/miou": metrics["miou"], "val/avg_views": metrics["avg_views"],

@@ -1,0 +1,101 @@
+"""Where on the satellite a drone pixel can lie, from the camera's known pose (ours).
+
+A drone camera of the viewpoint grid has a known pose (SPEC §2), so the pixel that shows the
+target back-projects to a ray.  The target stands on the ground and is at most
+``max_height_m`` tall, so the pixel lies on the ray between heights 0 and ``max_height_m``:
+on the satellite that is a segment along the viewing direction (the *ground track*), and the
+target's footprint centre lies on it or up to ``beyond_m`` past it (the visible pixel is on the
+near side of the object).  :class:`PosePrior` turns a track into log-probabilities over the
+satellite cells, a Gaussian tube of width ``sigma_m`` around it: one view says along which
+line the target is, a second view from another azimuth says where on that line.
+
+World frame as in :mod:`activegeo.geometry.viewpoints`: x east, y north, metres, origin at
+the scene centre; the satellite is a north-up square of side ``extent_m`` centred there.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from activegeo.geometry.viewpoints import ViewpointGrid
+
+
+@dataclass(frozen=True)
+class PosePrior:
+    """Satellite-cell log-priors from (viewpoint id, pixel) pairs.
+
+    ``sat_grid`` (rows, cols) of satellite cells, row-major like the localizer's; the
+    defaults fit SynthGeo's objects (targets 3.5-9 m tall, footprints of 5-15 m)."""
+
+    grid: ViewpointGrid
+    extent_m: float
+    sat_grid: tuple[int, int]
+    max_height_m: float = 9.0
+    beyond_m: float = 6.0
+    sigma_m: float = 4.0
+
+    def ground_track(self, view_id: int, xy: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
+        """Viewpoint id, normalized drone-image point (x right, y down, 0..1) -> the track's
+        two ends (far, near), world xy (2,) each: the ray's ground point extended ``beyond_m``
+        away from the camera, and its point at ``max_height_m``."""
+        pose = self.grid.pose(view_id)
+        f = 0.5 / math.tan(math.radians(pose.fov_deg) / 2)  # focal length in image widths
+        ray = pose.rotation.T @ np.array([(xy[0] - 0.5) / f, (xy[1] - 0.5) / f, 1.0])
+        if ray[2] >= -1e-9:
+            raise ValueError(f"view {view_id}: the pixel at {tuple(xy)} looks at or above the horizon")
+
+        def at_height(h: float) -> np.ndarray:
+            return pose.position[:2] + (h - pose.position[2]) / ray[2] * ray[:2]
+
+        ground, top = at_height(0.0), at_height(self.max_height_m)
+        away = (ground - top) / max(float(np.linalg.norm(ground - top)), 1e-9)
+        return ground + self.beyond_m * away, top
+
+    def cell_centres(self) -> np.ndarray:
+        """(Ns, 2) world xy of the satellite cells' centres, row-major (row 0 = north)."""
+        gh, gw = self.sat_grid
+        ys, xs = np.meshgrid((np.arange(gh) + 0.5) / gh, (np.arange(gw) + 0.5) / gw, indexing="ij")
+        return np.stack([xs.ravel() * self.extent_m - self.extent_m / 2,
+                         self.extent_m / 2 - ys.ravel() * self.extent_m], axis=1)
+
+    def log_prior(self, view_ids: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
+        """(R,) viewpoint ids, (R, 2) normalized drone points (NaN = unknown) -> (R, Ns) float32
+        log-probabilities over satellite cells (each row sums to 1 in probability); a row with
+        an unknown point is all zeros (adds nothing to a log-map)."""
+        centres = self.cell_centres()
+        out = torch.zeros(len(view_ids), len(centres))
+        for i, (v, p) in enumerate(zip(view_ids.tolist(), xy.double().tolist(), strict=True)):
+            if math.isnan(p[0]) or math.isnan(p[1]):
+                continue
+            a, b = self.ground_track(int(v), (p[0], p[1]))
+            ab = b - a
+            t = np.clip((centres - a) @ ab / max(float(ab @ ab), 1e-9), 0.0, 1.0)
+            dist2 = ((centres - (a + t[:, None] * ab)) ** 2).sum(1)
+            out[i] = torch.log_softmax(torch.from_numpy(-dist2 / (2 * self.sigma_m**2)), 0).float()
+        return out
+
+
+def satellite_extent_m(manifest: dict | None, split: str) -> float | None:
+    """The satellite's side in metres of ``split``, as a SynthGeo manifest records it (the
+    zero-shot split has its own generator); None when the manifest does not say (real data)."""
+    config = ((manifest or {}).get("generator") or {}).get("config") or {}
+    generator = config.get("zeroshot_generator" if split == "zeroshot" else "generator") or {}
+    extent = generator.get("extent_m")
+    return float(extent) if extent else None
+
+
+def pose_prior_for(ds, sat_grid: tuple[int, int]) -> PosePrior:
+    """The :class:`PosePrior` of a dataset split (a ``GeoDataset``) whose manifest records its
+    viewpoint grid and satellite extent; ValueError naming what is missing otherwise."""
+    if not (ds.manifest or {}).get("viewpoints"):
+        raise ValueError(f"{ds.root}: the manifest records no viewpoint grid (camera poses), "
+                         "which the pose prior needs")
+    extent = satellite_extent_m(ds.manifest, ds.split)
+    if extent is None:
+        raise ValueError(f"{ds.root}: the manifest records no satellite extent for split {ds.split!r}, "
+                         "which the pose prior needs")
+    return PosePrior(ds.grid, extent, tuple(sat_grid))
