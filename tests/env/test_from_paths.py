@@ -56,3 +56,20 @@ def test_make_vec_from_paths_and_bad_paths(tiny_dataset, localizer_run, tmp_path
         gym.make(ENV_ID, data=tmp_path / "nope", localizer=localizer_run)
     with pytest.raises(UserError, match="prompt must be"):
         gym.make(ENV_ID, data=tiny_dataset, localizer=localizer_run, prompt="X")
+
+
+def test_envs_from_paths_with_the_pose_prior_add_each_prompt_s_prior(tiny_dataset, localizer_run):
+    from activegeo.env import ActiveGeoEnv
+    from activegeo.env.world import load_world
+
+    world = load_world(tiny_dataset, localizer_run, "train", "P+B+L", pose_prior=True)
+    assert world.sat_log_prior.shape == (len(world.episodes), world.localizer.sat_grid[0] * world.localizer.sat_grid[1])
+    assert load_world(tiny_dataset, localizer_run, "train", "P+B+L").sat_log_prior is None
+    plain = ActiveGeoEnv.from_paths(tiny_dataset, localizer_run, sequential=True)
+    prior = ActiveGeoEnv.from_paths(tiny_dataset, localizer_run, sequential=True, pose_prior=True)
+    assert torch.equal(prior.sat_log_prior, world.sat_log_prior)
+    boxes = [env.reset(seed=0)[1]["box"] for env in (plain, prior)]
+    assert not np.allclose(boxes[0], boxes[1])
+    vec = ActiveGeoVectorEnv.from_paths(tiny_dataset, localizer_run, num_envs=2, pose_prior=True)
+    vec.reset(seed=0)
+    assert vec._batch.prior is not None

@@ -3,7 +3,6 @@ import copy
 import torch
 
 from activegeo.models.blocks import masked_mean, top_box
-
 from activegeo.models.localizer import build_localizer
 
 from .helpers import random_prompt, tiny_localizer

@@ -1,12 +1,13 @@
 """The engine and env on the real Localizer + FeatureCache at tiny sizes."""
 
+import pytest
 import torch
 from gymnasium.utils.env_checker import check_env
 
 from activegeo.env import ActiveGeoEnv
 from activegeo.models.feature_cache import FeatureCache
 from activegeo.policy import ActionPolicy, PolicyConfig
-from activegeo.rollout.engine import EpisodeSpec, run_episodes
+from activegeo.rollout.engine import EpisodeBatch, EpisodeSpec, run_episodes
 from activegeo.rollout.policies import LearnedPolicy, OraclePolicy
 from models.helpers import TINY, MemoryReader, random_prompt, tiny_localizer
 
@@ -65,3 +66,29 @@ def test_unseen_views_stay_private_with_the_real_localizer():
 def test_env_checker_with_the_real_localizer():
     loc, cache, eps, prompt = _world(n_scenes=2, per_scene=1)
     check_env(ActiveGeoEnv(loc, cache, eps, prompt, SAT), skip_render_check=True)
+
+
+def test_a_zero_satellite_prior_changes_nothing_and_a_sharp_one_moves_every_box_there():
+    loc, cache, eps, prompt = _world(n_scenes=2, per_scene=2)
+    policy = OraclePolicy(stop_iou=0.99, min_gain=-1.0)  # its lookahead decodes with the prior too
+    plain = run_episodes(loc, cache, eps, prompt, policy, SAT)
+    zeros = run_episodes(loc, cache, eps, prompt, policy, SAT, sat_log_prior=torch.zeros(len(eps), 36))
+    for a, b in zip(zeros, plain, strict=True):  # equal up to the map's re-normalization
+        assert a.views == b.views and torch.allclose(torch.tensor(a.boxes), torch.tensor(b.boxes), atol=1e-3)
+    sharp = torch.full((len(eps), 36), -1e4)
+    sharp[:, 14] = 0.0  # cell (row 2, col 2) of the 6 x 6 grid: centre (20, 20) px of 48
+    for rec in run_episodes(loc, cache, eps, prompt, policy, SAT, sat_log_prior=sharp):
+        for x0, y0, x1, y1 in rec.boxes:
+            assert 16 <= (x0 + x1) / 2 <= 24 and 16 <= (y0 + y1) / 2 <= 24
+
+
+def test_restarting_rows_of_a_batch_with_a_prior_needs_their_prior():
+    loc, cache, eps, prompt = _world(n_scenes=1, per_scene=2)
+    tokens, pad = loc.encode_prompt(prompt)
+    batch = EpisodeBatch(loc, cache, eps, tokens.detach(), pad.clone(), SAT, sat_log_prior=torch.zeros(2, 36))
+    rows = torch.tensor([1])
+    with pytest.raises(ValueError, match="sat_log_prior"):
+        batch.restart(rows, [eps[0]], tokens[:1].detach(), pad[:1])
+    batch.restart(rows, [eps[0]], tokens[:1].detach(), pad[:1], torch.zeros(1, 36))
+    # row 1 now runs episode 0 (batch 1 vs batch 2 kernels: equal to rounding)
+    assert torch.allclose(torch.tensor(batch.records[1].boxes), torch.tensor(batch.records[0].boxes), atol=1e-3)

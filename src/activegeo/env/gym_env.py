@@ -59,10 +59,12 @@ class ActiveGeoEnv(gym.Env):
         max_obs: int = MAX_OBSERVATIONS,
         angles_deg: np.ndarray | None = None,
         sequential: bool = False,
+        sat_log_prior: torch.Tensor | None = None,
     ):
         if not episodes or any(e.gt_box is None for e in episodes):
             raise ValueError("the environment needs episodes with ground-truth boxes")
         self.loc, self.cache, self.prompt = localizer, cache, prompt
+        self.sat_log_prior = sat_log_prior  # (len(episodes), Ns) or None: see EpisodeBatch
         self.episodes, self.sat_px, self.max_obs = list(episodes), sat_px, max_obs
         self.reward_cfg, self.angles_deg = reward or RewardConfig(), angles_deg
         self.sequential, self._next = sequential, 0
@@ -74,17 +76,20 @@ class ActiveGeoEnv(gym.Env):
     @classmethod
     def from_paths(cls, data: str | Path, localizer: str | Path, split: str = "train", prompt: str = "P+B+L",
                    lam: float = 0.01, lam_move: float = 0.0, delta_rho: bool = True,
-                   max_episodes: int | None = None, device: str = "cpu", **kw) -> ActiveGeoEnv:
+                   max_episodes: int | None = None, device: str = "cpu", pose_prior: bool = False, **kw) -> ActiveGeoEnv:
         """Dataset root + localizer run folder -> env over the split's episodes (see
         :func:`activegeo.env.world.load_world`); ``kw`` as in ``__init__``."""
-        w = load_world(data, localizer, split, prompt, max_episodes, device)
+        w = load_world(data, localizer, split, prompt, max_episodes, device, pose_prior)
         return cls(w.localizer, w.cache, w.episodes, w.prompt, w.sat_px,
-                   RewardConfig(lam, lam_move, delta_rho), angles_deg=w.angles_deg, **kw)
+                   RewardConfig(lam, lam_move, delta_rho), angles_deg=w.angles_deg,
+                   sat_log_prior=w.sat_log_prior, **kw)
 
     def _start(self, index: int) -> EpisodeBatch:
         with torch.no_grad():
             tokens, pad = self.loc.encode_prompt(self.prompt.take(torch.tensor([index])))
-        return EpisodeBatch(self.loc, self.cache, [self.episodes[index]], tokens, pad, self.sat_px, self.max_obs)
+        prior = None if self.sat_log_prior is None else self.sat_log_prior[index : index + 1]
+        return EpisodeBatch(self.loc, self.cache, [self.episodes[index]], tokens, pad, self.sat_px, self.max_obs,
+                            sat_log_prior=prior)
 
     def _obs(self) -> dict[str, np.ndarray]:
         return {

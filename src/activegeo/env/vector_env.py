@@ -51,12 +51,14 @@ class ActiveGeoVectorEnv(VectorEnv):
         max_obs: int = MAX_OBSERVATIONS,
         angles_deg: np.ndarray | None = None,
         sequential: bool = False,
+        sat_log_prior: torch.Tensor | None = None,
     ):
         if not episodes or any(e.gt_box is None for e in episodes):
             raise ValueError("the environment needs episodes with ground-truth boxes")
         if num_envs < 1 or (sequential and len(episodes) < num_envs):
             raise ValueError(f"num_envs={num_envs} needs 1..{len(episodes)} envs for {len(episodes)} episodes")
         self.loc, self.cache, self.prompt = localizer, cache, prompt
+        self.sat_log_prior = sat_log_prior  # (len(episodes), Ns) or None: see EpisodeBatch
         self.episodes, self.sat_px, self.max_obs = list(episodes), sat_px, max_obs
         self.reward_cfg, self.angles_deg = reward or RewardConfig(), angles_deg
         if self.reward_cfg.lam_move and angles_deg is None:
@@ -75,11 +77,12 @@ class ActiveGeoVectorEnv(VectorEnv):
     @classmethod
     def from_paths(cls, data: str | Path, localizer: str | Path, num_envs: int = 8, split: str = "train",
                    prompt: str = "P+B+L", lam: float = 0.01, lam_move: float = 0.0, delta_rho: bool = True,
-                   max_episodes: int | None = None, device: str = "cpu", **kw) -> ActiveGeoVectorEnv:
+                   max_episodes: int | None = None, device: str = "cpu", pose_prior: bool = False, **kw) -> ActiveGeoVectorEnv:
         """Dataset root + localizer run folder -> vector env (see :func:`activegeo.env.world.load_world`)."""
-        w = load_world(data, localizer, split, prompt, max_episodes, device)
+        w = load_world(data, localizer, split, prompt, max_episodes, device, pose_prior)
         return cls(w.localizer, w.cache, w.episodes, w.prompt, w.sat_px, num_envs,
-                   RewardConfig(lam, lam_move, delta_rho), angles_deg=w.angles_deg, **kw)
+                   RewardConfig(lam, lam_move, delta_rho), angles_deg=w.angles_deg,
+                   sat_log_prior=w.sat_log_prior, **kw)
 
     # --- episodes ---------------------------------------------------------------------------
     def _draw(self, envs: np.ndarray) -> np.ndarray:
@@ -95,11 +98,14 @@ class ActiveGeoVectorEnv(VectorEnv):
         with torch.no_grad():
             return self.loc.encode_prompt(self.prompt.take(torch.as_tensor(index)))
 
+    def _prior(self, index: np.ndarray) -> torch.Tensor | None:
+        return None if self.sat_log_prior is None else self.sat_log_prior[torch.as_tensor(index)]
+
     def _new_batch(self) -> EpisodeBatch:
         index = self._draw(np.arange(self.num_envs))
         tokens, pad = self._prompt(index)
         return EpisodeBatch(self.loc, self.cache, [self.episodes[i] for i in index], tokens, pad,
-                            self.sat_px, self.max_obs)
+                            self.sat_px, self.max_obs, sat_log_prior=self._prior(index))
 
     # --- observations -----------------------------------------------------------------------
     def action_masks(self) -> np.ndarray:
@@ -151,7 +157,8 @@ class ActiveGeoVectorEnv(VectorEnv):
         if len(restart):
             index = self._draw(restart)
             tokens, pad = self._prompt(index)
-            b.restart(torch.as_tensor(restart), [self.episodes[i] for i in index], tokens, pad)
+            b.restart(torch.as_tensor(restart), [self.episodes[i] for i in index], tokens, pad,
+                      self._prior(index))
         invalid = np.zeros(n, dtype=np.bool_)
         invalid[rows] = ~legal
         self._autoreset = terminated

@@ -12,9 +12,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from activegeo.data.dataset import GeoDataset
-from activegeo.eval.run import episode_specs, prompt_batch, subsample
+from activegeo.eval.run import episode_specs, prompt_batch, prompt_pose_prior, subsample
 from activegeo.models.checkpoint import load_trained_localizer
 from activegeo.models.feature_cache import FeatureCache
 from activegeo.models.prompt_encoder import PromptBatch, parse_prompt_spec
@@ -35,11 +36,15 @@ class World:
     sat_px: int
     angles_deg: np.ndarray | None
     """(M, M) degrees flown between viewpoints, None when the dataset has no grid."""
+    sat_log_prior: torch.Tensor | None = None
+    """(len(episodes), Ns) each prompt's pose prior (``pose_prior=True``), or None."""
 
 
 def load_world(data: str | Path, localizer: str | Path, split: str = "train", prompt: str = "P+B+L",
-               max_episodes: int | None = None, device: str = "cpu") -> World:
-    """Dataset root + localizer run folder -> :class:`World`; UserError on bad input."""
+               max_episodes: int | None = None, device: str = "cpu", pose_prior: bool = False) -> World:
+    """Dataset root + localizer run folder -> :class:`World`; UserError on bad input.
+    ``pose_prior``: every episode adds its prompt's pose prior (as ``activegeo eval
+    --pose-prior`` and the demo's policies do)."""
     parse_prompt_spec(prompt)
     loc, tok, _ = load_trained_localizer(localizer, device=device)
     ds = GeoDataset(data, split)
@@ -47,6 +52,7 @@ def load_world(data: str | Path, localizer: str | Path, split: str = "train", pr
     if not episodes:
         raise UserError(f"split '{split}' has no episodes", Path(data) / split / "episodes.jsonl")
     angles = ds.grid.angle_between_deg() if ds.grid is not None else None
-    return World(loc, FeatureCache(loc, ds, device), episode_specs(ds, episodes),
-                 prompt_batch(ds, episodes, tok, prompt), int(ds.load_satellite(episodes[0].scene).shape[1]),
-                 angles)
+    batch = prompt_batch(ds, episodes, tok, prompt)
+    prior = prompt_pose_prior(ds, loc, episodes, batch) if pose_prior else None
+    return World(loc, FeatureCache(loc, ds, device), episode_specs(ds, episodes), batch,
+                 int(ds.load_satellite(episodes[0].scene).shape[1]), angles, prior)

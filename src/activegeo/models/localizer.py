@@ -46,7 +46,6 @@ from activegeo.models.blocks import (
 )
 from activegeo.models.prompt_encoder import PromptBatch, PromptEncoder
 
-
 # the gate's two numbers are scaled so that stage 1's small learning rate (Adam moves a number by
 # about lr a step) can open it fully within a schedule of a few thousand steps
 MV_GATE_SCALE = 10.0

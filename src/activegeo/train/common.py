@@ -35,7 +35,14 @@ from activegeo.models.checkpoint import (
     model_dir,
 )
 from activegeo.policy.checkpoint import BEST_DIR
-from activegeo.utils.config import KEYED_WHEN_SET, NOT_KEYED, describe_difference, jsonable, path_kind, settings_key
+from activegeo.utils.config import (
+    KEYED_WHEN_SET,
+    NOT_KEYED,
+    describe_difference,
+    jsonable,
+    path_kind,
+    settings_key,
+)
 from activegeo.utils.errors import UserError
 from activegeo.utils.io import atomic_path, atomic_write_json, read_json, sha256_file
 from activegeo.utils.precision import resolve_precision
