@@ -43,9 +43,10 @@ def test_log_prior_rows_are_distributions_peaking_on_the_track_and_unknown_point
     assert lp[0][7 * 16 + 7] > lp[0][7 * 16 + 2]  # 3.75 m from the track vs 41 m
 
 
-def test_a_pixel_above_the_horizon_is_refused():
+def test_a_pixel_above_the_horizon_has_no_track_and_adds_nothing():
     with pytest.raises(ValueError, match="horizon"):
         PRIOR.ground_track(54, (0.5, -5.0))
+    assert torch.equal(PRIOR.log_prior(torch.tensor([54]), torch.tensor([[0.5, -5.0]])), torch.zeros(1, 256))
 
 
 def test_satellite_extent_comes_from_the_split_s_generator_and_real_data_has_none():

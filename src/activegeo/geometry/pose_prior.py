@@ -65,13 +65,16 @@ class PosePrior:
     def log_prior(self, view_ids: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
         """(R,) viewpoint ids, (R, 2) normalized drone points (NaN = unknown) -> (R, Ns) float32
         log-probabilities over satellite cells (each row sums to 1 in probability); a row with
-        an unknown point is all zeros (adds nothing to a log-map)."""
+        an unknown point, or one at or above the horizon, is all zeros (adds nothing to a log-map)."""
         centres = self.cell_centres()
         out = torch.zeros(len(view_ids), len(centres))
         for i, (v, p) in enumerate(zip(view_ids.tolist(), xy.double().tolist(), strict=True)):
             if math.isnan(p[0]) or math.isnan(p[1]):
                 continue
-            a, b = self.ground_track(int(v), (p[0], p[1]))
+            try:
+                a, b = self.ground_track(int(v), (p[0], p[1]))
+            except ValueError:  # the sky: no ground point
+                continue
             ab = b - a
             t = np.clip((centres - a) @ ab / max(float(ab @ ab), 1e-9), 0.0, 1.0)
             dist2 = ((centres - (a + t[:, None] * ab)) ** 2).sum(1)

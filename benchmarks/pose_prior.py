@@ -1,0 +1,118 @@
+"""What the cameras' known poses tell: the pose prior of one view, and of more views.
+
+    python benchmarks/pose_prior.py --data data/demo --localizer runs/demo/runs/multiview \
+        [--split test] [--episodes 2000] [--prompt P+B+L]
+
+The pixel that shows the target back-projects, through the known camera pose, to a ground track
+on the satellite (:mod:`activegeo.geometry.pose_prior`).  Rows, each a mean IoU on the same
+episodes with its paired difference to ``1 view`` (95% interval, clustered by scene); views 2-4
+are those of the fixed-k baselines:
+- ``1 view``: Q_1 decoded, no prior;
+- ``1 view + its pose prior``: the prompt's track in the initial view (what ``activegeo eval
+  --pose-prior`` adds);
+- ``k views + GT tracks (perfect re-id)``: also the track of the target's own point in views
+  2..k (none where a view does not show it), Q_1 decoded: what triangulating the target from
+  more views can add when each view's target pixel is known;
+- ``k views + the model's re-id tracks``: the same with each later view's pixel taken from the
+  localizer's re-identification (its cosine match over the view's cells, a mixture of the
+  cells' tracks): what the model can use today.
+The last line: perfect re-id with 2 views minus the first view's prior alone.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from bench_localizer import episode_probe_parser
+from fusion_ceiling import top_iou
+
+from activegeo.data.dataset import GeoDataset
+from activegeo.data.samples import satellite_target
+from activegeo.eval.metrics import paired_difference
+from activegeo.eval.run import subsample
+from activegeo.geometry.pose_prior import pose_prior_for
+from activegeo.models.checkpoint import load_trained_localizer
+from activegeo.models.feature_cache import FeatureCache
+from activegeo.models.prompt_encoder import make_prompt_batch
+from activegeo.rollout.policies import FixedKPolicy
+from activegeo.utils.precision import autocast, resolve_precision
+
+
+def cell_tracks(prior, view: int, grid: tuple[int, int]) -> torch.Tensor:
+    """(N, Ns) probabilities of the track of every drone cell's centre of ``view``."""
+    gh, gw = grid
+    xy = torch.tensor([((c % gw + 0.5) / gw, (c // gw + 0.5) / gh) for c in range(gh * gw)])
+    return prior.log_prior(torch.full((gh * gw,), view), xy).exp()
+
+
+@torch.no_grad()
+def chunk_rows(loc, tok, ds, cache, prior, eps, prompt, precision, tracks) -> dict[str, np.ndarray]:
+    px, sat_px = loc.config["uav_px"], loc.config["sat_px"]
+    feats = cache.get_many([e.scene for e in eps])
+    targets = [ds.target(e.scene, e.target) for e in eps]
+    later = [FixedKPolicy(4).view_order(e, f.available.numpy())[:3] for e, f in zip(eps, feats, strict=True)]
+    sat = torch.stack([f.sat for f in feats])
+    gt = torch.stack([satellite_target(t, sat_px, sat_px) for t in targets])
+    batch = make_prompt_batch(eps, px, tok, prompt)
+    out = {}
+    with autocast(precision, sat.device):
+        tokens, pad = loc.encode_prompt(batch)
+        q1 = loc.init_query(tokens, pad, torch.stack([f.views[e.initial_view - 1] for e, f in zip(eps, feats)]))
+        out["1 view"] = top_iou(loc.decode(q1, pad, sat), gt)
+        first = prior.log_prior(torch.tensor([e.initial_view for e in eps]), batch.location())
+        out["1 view + its pose prior"] = top_iou(loc.decode(q1, pad, sat, sat_log_prior=first), gt)
+        perfect, model = first.clone(), first.clone()
+        target = loc._slot(q1, pad)[1]  # the target's re-id embedding (None without re-id)
+        for step in range(3):
+            k = step + 2
+            ids = [o[step] for o in later]
+            own = torch.tensor([t.points[v - 1] if t.points[v - 1] is not None else (float("nan"),) * 2
+                                for t, v in zip(targets, ids, strict=True)]) / px
+            perfect = perfect + prior.log_prior(torch.tensor(ids), own)
+            out[f"{k} views + GT tracks (perfect re-id)"] = top_iou(loc.decode(q1, pad, sat, sat_log_prior=perfect), gt)
+            if target is None:
+                continue
+            views = torch.stack([f.views[v - 1] for v, f in zip(ids, feats, strict=True)])
+            match = torch.softmax(loc._match(loc._split(views)[1], target), -1)  # (B, N)
+            mix = (match[:, None, :] @ torch.stack([tracks(v) for v in ids]))[:, 0]
+            model = model + torch.log(mix / mix.sum(1, keepdim=True)).clamp_min(-1e4)
+            out[f"{k} views + the model's re-id tracks"] = top_iou(loc.decode(q1, pad, sat, sat_log_prior=model), gt)
+    return out
+
+
+def main() -> None:
+    ap = episode_probe_parser(__doc__.splitlines()[0], episodes=2000)
+    ap.add_argument("--precision", default="auto")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    loc, tok, _ = load_trained_localizer(args.localizer)
+    loc.eval()
+    ds = GeoDataset(args.data, args.split)
+    prior = pose_prior_for(ds, loc.sat_grid)
+    precision = resolve_precision(args.precision, torch.device("cpu"))
+    cache = FeatureCache(loc, ds, "cpu", precision=precision)
+    eps = subsample(ds.episodes, args.episodes)
+    grid = loc.uav_encoder.grid(loc.config["uav_px"])
+    memo: dict[int, torch.Tensor] = {}
+
+    def tracks(view: int) -> torch.Tensor:
+        if view not in memo:
+            memo[view] = cell_tracks(prior, view, grid)
+        return memo[view]
+
+    chunks = [chunk_rows(loc, tok, ds, cache, prior, eps[lo:lo + 128], args.prompt, precision, tracks)
+              for lo in range(0, len(eps), 128)]
+    ious = {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}
+    scenes = [e.scene for e in eps]
+    print(f"{args.localizer} on {args.split} ({len(eps)} episodes, prompt {args.prompt}; later views = fixed-k's)")
+    for k, v in ious.items():
+        d = paired_difference(v.tolist(), ious["1 view"].tolist(), scenes)
+        print(f"  {k:38s} mIoU {v.mean():.3f}  vs 1 view {d['diff']:+.3f} [{d['lo']:+.3f}, {d['hi']:+.3f}]")
+    d = paired_difference(ious["2 views + GT tracks (perfect re-id)"].tolist(),
+                          ious["1 view + its pose prior"].tolist(), scenes)
+    print(f"a second view's track with perfect re-id - the first view's prior alone: {d['diff']:+.3f} "
+          f"[{d['lo']:+.3f}, {d['hi']:+.3f}]")
+
+
+if __name__ == "__main__":
+    main()
