@@ -57,7 +57,7 @@ def chunk_rows(loc, tok, ds, cache, prior, eps, prompt, precision, tracks) -> di
     out = {}
     with autocast(precision, sat.device):
         tokens, pad = loc.encode_prompt(batch)
-        q1 = loc.init_query(tokens, pad, torch.stack([f.views[e.initial_view - 1] for e, f in zip(eps, feats)]))
+        q1 = loc.init_query(tokens, pad, torch.stack([f.views[e.initial_view - 1] for e, f in zip(eps, feats, strict=True)]))
         out["1 view"] = top_iou(loc.decode(q1, pad, sat), gt)
         first = prior.log_prior(torch.tensor([e.initial_view for e in eps]), batch.location())
         out["1 view + its pose prior"] = top_iou(loc.decode(q1, pad, sat, sat_log_prior=first), gt)
