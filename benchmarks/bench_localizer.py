@@ -4,13 +4,17 @@ and the command line of the benchmarks that probe a trained one on a split's epi
 from __future__ import annotations
 
 import argparse
+from dataclasses import dataclass
 
 import torch
 
 from activegeo.data.dataset import GeoDataset
+from activegeo.eval.run import subsample
 from activegeo.models.checkpoint import load_trained_localizer
+from activegeo.models.feature_cache import FeatureCache
 from activegeo.models.localizer import build_localizer
 from activegeo.models.tokenizer import WordTokenizer
+from activegeo.utils.precision import resolve_precision
 
 
 def trained_or_untrained(ds: GeoDataset, run: str | None):
@@ -27,7 +31,7 @@ def trained_or_untrained(ds: GeoDataset, run: str | None):
 
 
 def episode_probe_parser(description: str, episodes: int) -> argparse.ArgumentParser:
-    """--data, --localizer (a multiview run), --split, --prompt, --episodes, --threads."""
+    """--data, --localizer (a multiview run), --split, --prompt, --episodes, --threads, --precision."""
     ap = argparse.ArgumentParser(description=description)
     ap.add_argument("--data", required=True)
     ap.add_argument("--localizer", required=True, help="a multiview (or base) localizer run")
@@ -35,4 +39,29 @@ def episode_probe_parser(description: str, episodes: int) -> argparse.ArgumentPa
     ap.add_argument("--prompt", default="P+B+L")
     ap.add_argument("--episodes", type=int, default=episodes)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--precision", default="auto")
     return ap
+
+
+@dataclass
+class EpisodeProbe:
+    """What a probe of :func:`episode_probe_parser`'s arguments works on."""
+
+    loc: object
+    tok: object
+    ds: GeoDataset
+    precision: str
+    cache: FeatureCache
+    episodes: list
+
+
+def open_episode_probe(args) -> EpisodeProbe:
+    """The trained localizer (eval mode), the split, the resolved precision, a feature cache and the
+    seeded episode subset of the evaluation, on ``args.threads`` CPU threads."""
+    torch.set_num_threads(args.threads)
+    loc, tok, _ = load_trained_localizer(args.localizer)
+    loc.eval()
+    ds = GeoDataset(args.data, args.split)
+    precision = resolve_precision(args.precision, torch.device("cpu"))
+    return EpisodeProbe(loc, tok, ds, precision, FeatureCache(loc, ds, "cpu", precision=precision),
+                        subsample(ds.episodes, args.episodes))

@@ -28,19 +28,15 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from bench_localizer import episode_probe_parser
+from bench_localizer import episode_probe_parser, open_episode_probe
 
-from activegeo.data.dataset import GeoDataset
 from activegeo.data.samples import prompt_item, satellite_target
 from activegeo.eval.metrics import paired_difference
-from activegeo.eval.run import subsample
 from activegeo.geometry import boxes as bx
 from activegeo.models.blocks import top_box
-from activegeo.models.checkpoint import load_trained_localizer
-from activegeo.models.feature_cache import FeatureCache
 from activegeo.models.prompt_encoder import make_prompt_batch
 from activegeo.rollout.policies import FixedKPolicy
-from activegeo.utils.precision import autocast, resolve_precision
+from activegeo.utils.precision import autocast
 
 ROWS = ("1 view", "2 views, the model", "view 2 alone, its own prompt", "perfect re-id, mixture",
         "perfect re-id, product", "model's re-id, mixture", "better of the two (uses GT)",
@@ -126,17 +122,9 @@ def fuse_chunk(loc, tok, ds, cache, eps, prompt: str, precision: str) -> dict[st
 
 
 def main() -> None:
-    ap = episode_probe_parser(__doc__.splitlines()[0], episodes=600)
-    ap.add_argument("--precision", default="auto")
-    args = ap.parse_args()
-    torch.set_num_threads(args.threads)
-
-    loc, tok, _ = load_trained_localizer(args.localizer)
-    loc.eval()
-    ds = GeoDataset(args.data, args.split)
-    precision = resolve_precision(args.precision, torch.device("cpu"))
-    cache = FeatureCache(loc, ds, "cpu", precision=precision)
-    eps = subsample(ds.episodes, args.episodes)
+    args = episode_probe_parser(__doc__.splitlines()[0], episodes=600).parse_args()
+    probe = open_episode_probe(args)
+    loc, tok, ds, cache, eps, precision = probe.loc, probe.tok, probe.ds, probe.cache, probe.episodes, probe.precision
     chunks = [fuse_chunk(loc, tok, ds, cache, eps[lo:lo + 128], args.prompt, precision)
               for lo in range(0, len(eps), 128)]
     ious = {k: np.concatenate([c[k] for c in chunks]) for k in (*ROWS, "agreement")}

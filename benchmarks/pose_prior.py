@@ -23,19 +23,15 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from bench_localizer import episode_probe_parser
+from bench_localizer import episode_probe_parser, open_episode_probe
 from fusion_ceiling import top_iou
 
-from activegeo.data.dataset import GeoDataset
 from activegeo.data.samples import satellite_target
 from activegeo.eval.metrics import paired_difference
-from activegeo.eval.run import subsample
 from activegeo.geometry.pose_prior import pose_prior_for
-from activegeo.models.checkpoint import load_trained_localizer
-from activegeo.models.feature_cache import FeatureCache
 from activegeo.models.prompt_encoder import make_prompt_batch
 from activegeo.rollout.policies import FixedKPolicy
-from activegeo.utils.precision import autocast, resolve_precision
+from activegeo.utils.precision import autocast
 
 
 def cell_tracks(prior, view: int, grid: tuple[int, int]) -> torch.Tensor:
@@ -81,17 +77,10 @@ def chunk_rows(loc, tok, ds, cache, prior, eps, prompt, precision, tracks) -> di
 
 
 def main() -> None:
-    ap = episode_probe_parser(__doc__.splitlines()[0], episodes=2000)
-    ap.add_argument("--precision", default="auto")
-    args = ap.parse_args()
-    torch.set_num_threads(args.threads)
-    loc, tok, _ = load_trained_localizer(args.localizer)
-    loc.eval()
-    ds = GeoDataset(args.data, args.split)
+    args = episode_probe_parser(__doc__.splitlines()[0], episodes=2000).parse_args()
+    probe = open_episode_probe(args)
+    loc, tok, ds, cache, eps, precision = probe.loc, probe.tok, probe.ds, probe.cache, probe.episodes, probe.precision
     prior = pose_prior_for(ds, loc.sat_grid)
-    precision = resolve_precision(args.precision, torch.device("cpu"))
-    cache = FeatureCache(loc, ds, "cpu", precision=precision)
-    eps = subsample(ds.episodes, args.episodes)
     grid = loc.uav_encoder.grid(loc.config["uav_px"])
     memo: dict[int, torch.Tensor] = {}
 

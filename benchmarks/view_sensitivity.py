@@ -53,7 +53,8 @@ def main() -> None:
     loc, tok, _ = load_trained_localizer(args.localizer)
     recorder = LookaheadRecorder()
     ds = GeoDataset(args.data, args.split)
-    evaluate(loc, tok, ds, recorder, args.prompt, max_episodes=args.episodes, pose_prior=args.pose_prior)
+    evaluate(loc, tok, ds, recorder, args.prompt, max_episodes=args.episodes, precision=args.precision,
+             pose_prior=args.pose_prior)
     u1 = np.concatenate(recorder.first)
     cand = np.concatenate(recorder.candidates)
     gain = cand - u1[:, None]
