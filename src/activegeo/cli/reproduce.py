@@ -15,7 +15,7 @@ def register(subparsers) -> None:
         description="Run or reuse the runs a table needs (resumable, shared between tables) and "
         "write OUT/tables/<T>.md and .json with the paper's numbers beside ours. Each run uses "
         "the demo schedule: on 2 CPU cores the shared core runs (data, base, multiview, oracle, "
-        "SFT, GRPO) take about 30-35 minutes once; then 1b/1c/2b/view-distribution take a few "
+        "SFT, GRPO) take about 26-35 minutes once; then 1b/1c/2b/view-distribution take a few "
         "minutes of evaluation, 1a about 45 minutes (4 passive baselines, 7-20 minutes each), "
         "2a/3a/supervision/3b/history/delta-rho about 10-20 minutes (1-2 extra runs each), "
         "oracle-threshold about 5 minutes, aux about 20 minutes (1 extra base run), agent about "
