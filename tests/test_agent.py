@@ -1,5 +1,7 @@
 """The agent API drives the caller's acquire() exactly as the engine drives the cache."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -7,6 +9,7 @@ import torch
 from activegeo.agent import Agent
 from activegeo.data.dataset import GeoDataset
 from activegeo.eval.run import evaluate
+from activegeo.geometry.pose_prior import pose_prior_for
 from activegeo.models.checkpoint import checkpoint_dir, save_localizer
 from activegeo.models.localizer import build_localizer
 from activegeo.models.tokenizer import WordTokenizer
@@ -58,6 +61,24 @@ def test_agent_matches_the_engine_and_acquires_only_chosen_views(agent_and_data)
                            precision="fp32")  # the agent runs in fp32
         assert recs[0].views == res.views
         np.testing.assert_allclose(recs[0].boxes[-1], res.box, atol=1e-4)
+
+
+def test_agent_with_the_pose_prior_matches_the_evaluation_with_it(agent_and_data):
+    agent, ds = agent_and_data
+    prior = pose_prior_for(ds, agent.loc.sat_grid)
+    for ep in ds.episodes[:3]:
+        prompt = {"point": ep.point, "box": list(ep.box), "text": ep.text}
+        res = agent.localize(ds.load_satellite(ep.scene), ds.load_view(ep.scene, ep.initial_view), prompt,
+                             lambda v, scene=ep.scene: ds.load_view(scene, v), initial_view=ep.initial_view,
+                             pose_prior=prior)
+        _, recs = evaluate(agent.loc, agent.tok, ds, LearnedPolicy(agent.policy.policy), "P+B+L", episodes=[ep],
+                           precision="fp32", pose_prior=True)
+        assert recs[0].views == res.views
+        np.testing.assert_allclose(recs[0].boxes[-1], res.box, atol=1e-4)
+    with pytest.raises(UserError, match="satellite grid"):
+        agent.localize(ds.load_satellite(ep.scene), ds.load_view(ep.scene, ep.initial_view), prompt,
+                       lambda v: ds.load_view(ep.scene, v), initial_view=ep.initial_view,
+                       pose_prior=dataclasses.replace(prior, sat_grid=(3, 3)))
 
 
 def test_agent_rescales_boxes_to_the_callers_satellite(agent_and_data):

@@ -20,6 +20,7 @@ import torch
 from PIL import Image
 
 from activegeo.geometry.boxes import denormalize, normalize
+from activegeo.geometry.pose_prior import PosePrior
 from activegeo.models.checkpoint import load_trained_localizer
 from activegeo.models.feature_cache import SceneFeatures, images_to_tensor
 from activegeo.models.prompt_encoder import make_prompt_batch
@@ -108,13 +109,17 @@ class Agent:
 
     def localize(self, satellite: np.ndarray, first_view: np.ndarray, prompt: dict,
                  acquire: Callable[[int], np.ndarray], initial_view: int = 1,
-                 available: Sequence[int] | None = None, max_obs: int = 7) -> LocalizationResult:
+                 available: Sequence[int] | None = None, max_obs: int = 7,
+                 pose_prior: PosePrior | None = None) -> LocalizationResult:
         """Localize the prompted object on ``satellite``.
 
         satellite np.uint8 (S, S, 3), north up; first_view np.uint8 (H, W, 3) taken at
         viewpoint ``initial_view``; prompt: any of ``point`` (x, y) and ``box`` (x0, y0, x1, y1)
         in first-view pixels and ``text``; ``available``: viewpoint ids the drone can reach
-        (default: all).
+        (default: all).  ``pose_prior``: your viewpoint grid's camera geometry and the
+        satellite's extent, ``PosePrior(grid, extent_m, agent.loc.sat_grid)``, to add the
+        prompt's pose prior as ``activegeo eval --pose-prior`` does (the demo's policies were
+        trained with it).
         """
         h, w = np.asarray(first_view).shape[:2]
         if not 1 <= initial_view <= self.num_views:
@@ -132,8 +137,14 @@ class Agent:
         mask[initial_view - 1] = True
         cache = _QueryCache(SceneFeatures(sat_tokens, views, mask))
         batch = make_prompt_batch([prompt], (w, h), self.tok, "P+B+L")
+        prior = None
+        if pose_prior is not None:
+            if tuple(pose_prior.sat_grid) != tuple(self.loc.sat_grid):
+                raise UserError(f"pose_prior has satellite grid {tuple(pose_prior.sat_grid)}, the localizer "
+                                f"{tuple(self.loc.sat_grid)}")
+            prior = pose_prior.log_prior(torch.tensor([initial_view]), batch.location()).to(self.device)
         rec = run_episodes(self.loc, cache, [EpisodeSpec(0, _SCENE, initial_view)], batch.to(self.device),
-                           self.policy, self.sat_px, max_obs=max_obs, batch_size=1)[0]
+                           self.policy, self.sat_px, max_obs=max_obs, batch_size=1, sat_log_prior=prior)[0]
         # model satellite pixels -> the caller's satellite pixels
         boxes = [denormalize(normalize(np.asarray(b), self.sat_px, self.sat_px), sat_w, sat_h) for b in rec.boxes]
         return LocalizationResult(box=[float(x) for x in boxes[-1]], views=list(rec.views),
