@@ -24,7 +24,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from activegeo.utils.config import describe_difference, settings_key
+from activegeo.utils.config import describe_difference, settings_key, without_unset
 from activegeo.utils.errors import UserError
 from activegeo.utils.io import atomic_write_json, read_json
 from activegeo.utils.precision import resolve_precision
@@ -188,13 +188,17 @@ class Workspace:
         return self.localizer(f"baseline-{architecture}", "single", preset_key="baseline",
                               model={"architecture": architecture})
 
+    def _policy_stage(self, overrides: dict) -> dict:
+        """An oracle / SFT / GRPO config's overrides, with this workspace's pose prior unless given."""
+        return {"pose_prior": self.pose_prior, **overrides}
+
     def oracle(self, name: str, localizer: str, **overrides) -> Path:
         from activegeo.train.common import run_key
         from activegeo.train.oracle import META_FILE, preset, run_oracle
 
         cfg = dataclasses.replace(preset(self.preset), localizer=str(self.run_path(localizer)),
                                   data=str(self.data), out=str(self.run_path(name)), seed=self.seed,
-                                  **{"pose_prior": self.pose_prior, **overrides})
+                                  **self._policy_stage(overrides))
         run = Path(cfg.out)
         done = self._matches(f"oracle {name}", run, run_key(cfg)) and (run / META_FILE).is_file()
         self.log.run(f"oracle {name}", done, lambda: run_oracle(cfg, progress=self.progress))
@@ -206,7 +210,7 @@ class Workspace:
         cfg = dataclasses.replace(preset(self.preset), oracle=str(self.run_path(oracle)),
                                   localizer=str(self.run_path(localizer)), data=str(self.data),
                                   out=str(self.run_path(name)), seed=self.seed, resume=True,
-                                  **{"pose_prior": self.pose_prior, **overrides})
+                                  **self._policy_stage(overrides))
         return self._train(f"sft {name}", cfg, train_sft)
 
     def grpo(self, name: str, sft: str, localizer: str, **overrides) -> Path:
@@ -215,7 +219,7 @@ class Workspace:
         cfg = dataclasses.replace(preset(self.preset), sft=str(self.run_path(sft)),
                                   localizer=str(self.run_path(localizer)), data=str(self.data),
                                   out=str(self.run_path(name)), seed=self.seed, resume=True,
-                                  **{"pose_prior": self.pose_prior, **overrides})
+                                  **self._policy_stage(overrides))
         return self._train(f"grpo {name}", cfg, train_grpo)
 
     def evaluate(self, name: str, localizer: str, policy: str, split: str, prompt: str,
@@ -237,13 +241,13 @@ class Workspace:
         limit = max_episodes or EVAL_EPISODES.get(self.preset, {}).get(split)
         prior = self.pose_prior if pose_prior is None else pose_prior
         # what the numbers depend on (the label and extra columns are presentation)
-        key = settings_key({"split": split, "prompt": prompt, "seed": self.seed, "max_episodes": limit,
-                            "data": input_identity(self.data),
-                            "localizer": input_identity(self.run_path(localizer)),
-                            "policy": policy if policy in BUILTIN else input_identity(self.run_path(policy)),
-                            "k": str(k) if policy == "fixed-k" else None,
-                            "precision": resolve_precision("auto", "cpu"),  # evaluations load on the CPU
-                            **({"pose_prior": True} if prior else {})})
+        key = settings_key(without_unset({
+            "split": split, "prompt": prompt, "seed": self.seed, "max_episodes": limit,
+            "data": input_identity(self.data), "localizer": input_identity(self.run_path(localizer)),
+            "policy": policy if policy in BUILTIN else input_identity(self.run_path(policy)),
+            "k": str(k) if policy == "fixed-k" else None,
+            "precision": resolve_precision("auto", "cpu"),  # evaluations load on the CPU
+            "pose_prior": prior}))
         if self._matches(f"eval {name}", out, key) and (out / "metrics.json").is_file():
             self.log.run(f"eval {name}", True, lambda: None)
             return {**read_json(out / "metrics.json"), "name": name}
@@ -266,9 +270,9 @@ class Workspace:
             t0 = time.time()
             metrics, records = evaluate(loc, tok, ds, engine_policy, prompt, cache=self._caches[cache_key],
                                         max_episodes=limit, precision=precision, pose_prior=prior)
-            config = {"split": split, "prompt": prompt, "localizer": str(self.run_path(localizer)),
-                      "data": str(self.data), "seed": self.seed, "max_episodes": limit,
-                      "precision_resolved": precision, **({"pose_prior": True} if prior else {}), **desc}
+            config = without_unset({"split": split, "prompt": prompt, "localizer": str(self.run_path(localizer)),
+                                    "data": str(self.data), "seed": self.seed, "max_episodes": limit,
+                                    "precision_resolved": precision, "pose_prior": prior, **desc})
             metrics = {"split": split, "prompt": prompt, **desc, "label": label or name, **(extra or {}),
                        **metrics, "seconds": round(time.time() - t0, 2)}
             write_results(out, metrics, records, config)

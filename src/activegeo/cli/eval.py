@@ -30,6 +30,7 @@ def _run(args: argparse.Namespace) -> int:
     from activegeo.models.checkpoint import load_trained_localizer
     from activegeo.models.feature_cache import FeatureCache
     from activegeo.models.prompt_encoder import parse_prompt_spec
+    from activegeo.utils.config import without_unset
     from activegeo.utils.precision import resolve_precision
 
     cfg = dataclasses.replace(EvalConfig(), **given_settings(args, EvalConfig))
@@ -44,10 +45,10 @@ def _run(args: argparse.Namespace) -> int:
                          precision=precision)
     metrics, records = evaluate(loc, tok, ds, policy, cfg.prompt, cache=cache, batch_size=cfg.batch_size,
                                 max_episodes=cfg.max_episodes, precision=precision, pose_prior=cfg.pose_prior)
-    config = {"split": cfg.split, "prompt": cfg.prompt, "localizer": cfg.localizer,
-              "data": cfg.data, "seed": cfg.seed, "batch_size": cfg.batch_size,
-              "precision": cfg.precision, "precision_resolved": precision,
-              "max_episodes": cfg.max_episodes, **({"pose_prior": True} if cfg.pose_prior else {}), **desc}
+    config = without_unset({"split": cfg.split, "prompt": cfg.prompt, "localizer": cfg.localizer,
+                            "data": cfg.data, "seed": cfg.seed, "batch_size": cfg.batch_size,
+                            "precision": cfg.precision, "precision_resolved": precision,
+                            "max_episodes": cfg.max_episodes, "pose_prior": cfg.pose_prior, **desc})
     metrics = {"split": cfg.split, "prompt": cfg.prompt, **desc, **metrics,
                "seconds": round(time.time() - t0, 2)}
     path = write_results(Path(cfg.out), metrics, records, config)

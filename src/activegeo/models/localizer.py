@@ -68,7 +68,6 @@ class Localizer(nn.Module):
         sat_grid: tuple[int, int],
         reuse_init_for_mv: bool = False,
         reid_dim: int = 0,
-        mv_gate: bool = False,
     ):
         super().__init__()
         self.uav_encoder, self.sat_encoder, self.prompt_encoder = uav_encoder, sat_encoder, prompt_encoder
@@ -84,9 +83,7 @@ class Localizer(nn.Module):
             self.reid_sat_weight = nn.Parameter(torch.tensor(1.0))
         self.attn_init = CrossBlock(d, heads, ffn)
         self.attn_mv = CrossBlock(d, heads, ffn)
-        self.mv_gate = None
-        if mv_gate:
-            self.enable_mv_gate()
+        self.mv_gate = None  # stage 1 may add it: enable_mv_gate
         self.attn_sat = CrossBlock(d, heads, ffn)
         self.heat_q, self.heat_s = nn.Linear(d, d), nn.Linear(d, d)
         self.query_embed = nn.Parameter(torch.randn(num_queries, d) * 0.1)
@@ -395,7 +392,8 @@ def build_localizer(**numbers) -> Localizer:
     loc = Localizer(uav, sat, prompt, d=d, heads=cfg["heads"], ffn=cfg["ffn"],
                     num_queries=cfg["num_queries"], decoder_layers=cfg["decoder_layers"],
                     sat_grid=sat.grid(cfg["sat_px"]), reuse_init_for_mv=cfg["reuse_init_for_mv"],
-                    reid_dim=cfg["reid_dim"] if cfg["image_backbone"] == "dual" else 0,
-                    mv_gate=mv_gate)
-    loc.config = {**cfg, "mv_gate": True} if mv_gate else cfg
+                    reid_dim=cfg["reid_dim"] if cfg["image_backbone"] == "dual" else 0)
+    loc.config = cfg
+    if mv_gate:
+        loc.enable_mv_gate()
     return loc

@@ -36,12 +36,12 @@ from activegeo.models.checkpoint import (
 )
 from activegeo.policy.checkpoint import BEST_DIR
 from activegeo.utils.config import (
-    KEYED_WHEN_SET,
     NOT_KEYED,
     describe_difference,
     jsonable,
     path_kind,
     settings_key,
+    without_unset,
 )
 from activegeo.utils.errors import UserError
 from activegeo.utils.io import atomic_path, atomic_write_json, read_json, sha256_file
@@ -209,14 +209,12 @@ def run_key(cfg) -> dict:
         value = getattr(cfg, f.name)
         if f.name in NOT_KEYED or path_kind(f) == "output":
             continue
-        if f.name in KEYED_WHEN_SET and value == KEYED_WHEN_SET[f.name]:
-            continue
         if f.name == "precision":  # what the run computes in: auto resolves by the hardware
             value = resolve_precision(value, "cuda" if torch.cuda.is_available() else "cpu")
         if f.name == "model" and value.get("reid_encoder"):  # a run the model is built from
             value = {**value, "reid_encoder": input_identity(value["reid_encoder"])}
         settings[f.name] = input_identity(value) if path_kind(f) == "input" and value else value
-    return settings_key(settings)
+    return settings_key(without_unset(settings))
 
 
 def check_run_key(run_dir: Path, key: dict) -> None:

@@ -25,6 +25,11 @@ NOT_KEYED = {"resume"}
 # switches added after runs were keyed, whose default computes what runs did before: at the
 # default they stay out of a run's key, so the runs made before them stay valid
 KEYED_WHEN_SET = {"mv_gate": False, "pose_prior": False}
+
+
+def without_unset(settings: dict) -> dict:
+    """``settings`` without the :data:`KEYED_WHEN_SET` switches that sit at their default."""
+    return {k: v for k, v in settings.items() if not (k in KEYED_WHEN_SET and v == KEYED_WHEN_SET[k])}
 SHARED_DOCS = {
     "lr": "Peak AdamW learning rate.",
     "warmup": "Linear warm-up optimizer steps before the cosine decay.",
