@@ -63,18 +63,19 @@ def test_agent_matches_the_engine_and_acquires_only_chosen_views(agent_and_data)
         np.testing.assert_allclose(recs[0].boxes[-1], res.box, atol=1e-4)
 
 
-def test_agent_with_the_pose_prior_matches_the_evaluation_with_it(agent_and_data):
+@pytest.mark.parametrize("epipolar", [True, False])
+def test_agent_with_the_pose_prior_matches_the_evaluation_with_it(agent_and_data, epipolar):
     agent, ds = agent_and_data
     prior = pose_prior_for(ds, agent.loc.sat_grid)
     for ep in ds.episodes[:3]:
         prompt = {"point": ep.point, "box": list(ep.box), "text": ep.text}
         res = agent.localize(ds.load_satellite(ep.scene), ds.load_view(ep.scene, ep.initial_view), prompt,
                              lambda v, scene=ep.scene: ds.load_view(scene, v), initial_view=ep.initial_view,
-                             pose_prior=prior)
+                             pose_prior=prior, epipolar=epipolar)
         _, recs = evaluate(agent.loc, agent.tok, ds, LearnedPolicy(agent.policy.policy), "P+B+L", episodes=[ep],
-                           precision="fp32", pose_prior=True)
+                           precision="fp32", pose_prior=True, epipolar=epipolar)
         assert recs[0].views == res.views
-        np.testing.assert_allclose(recs[0].boxes[-1], res.box, atol=1e-4)
+        np.testing.assert_allclose(recs[0].boxes, res.boxes, atol=1e-4)
     with pytest.raises(UserError, match="satellite grid"):
         agent.localize(ds.load_satellite(ep.scene), ds.load_view(ep.scene, ep.initial_view), prompt,
                        lambda v: ds.load_view(ep.scene, v), initial_view=ep.initial_view,

@@ -110,7 +110,7 @@ class Agent:
     def localize(self, satellite: np.ndarray, first_view: np.ndarray, prompt: dict,
                  acquire: Callable[[int], np.ndarray], initial_view: int = 1,
                  available: Sequence[int] | None = None, max_obs: int = 7,
-                 pose_prior: PosePrior | None = None) -> LocalizationResult:
+                 pose_prior: PosePrior | None = None, epipolar: bool = True) -> LocalizationResult:
         """Localize the prompted object on ``satellite``.
 
         satellite np.uint8 (S, S, 3), north up; first_view np.uint8 (H, W, 3) taken at
@@ -118,8 +118,9 @@ class Agent:
         in first-view pixels and ``text``; ``available``: viewpoint ids the drone can reach
         (default: all).  ``pose_prior``: your viewpoint grid's camera geometry and the
         satellite's extent, ``PosePrior(grid, extent_m, agent.loc.sat_grid)``, to add the
-        prompt's pose prior as ``activegeo eval --pose-prior`` does (the demo's policies were
-        trained with it).
+        prompt's pose prior as ``activegeo eval --pose-prior`` does, and with ``epipolar`` its
+        epipolar band in every later view (``--epipolar``; the demo's policies were trained
+        with both).
         """
         h, w = np.asarray(first_view).shape[:2]
         if not 1 <= initial_view <= self.num_views:
@@ -137,14 +138,17 @@ class Agent:
         mask[initial_view - 1] = True
         cache = _QueryCache(SceneFeatures(sat_tokens, views, mask))
         batch = make_prompt_batch([prompt], (w, h), self.tok, "P+B+L")
-        prior = None
+        priors = {}
         if pose_prior is not None:
             if tuple(pose_prior.sat_grid) != tuple(self.loc.sat_grid):
                 raise UserError(f"pose_prior has satellite grid {tuple(pose_prior.sat_grid)}, the localizer "
                                 f"{tuple(self.loc.sat_grid)}")
-            prior = pose_prior.log_prior(torch.tensor([initial_view]), batch.location()).to(self.device)
+            first, where = torch.tensor([initial_view]), batch.location()
+            priors["sat_log_prior"] = pose_prior.log_prior(first, where).to(self.device)
+            if epipolar:
+                priors["view_log_prior"] = pose_prior.view_log_prior(first, where, self.loc.view_grid).to(self.device)
         rec = run_episodes(self.loc, cache, [EpisodeSpec(0, _SCENE, initial_view)], batch.to(self.device),
-                           self.policy, self.sat_px, max_obs=max_obs, batch_size=1, sat_log_prior=prior)[0]
+                           self.policy, self.sat_px, max_obs=max_obs, batch_size=1, **priors)[0]
         # model satellite pixels -> the caller's satellite pixels
         boxes = [denormalize(normalize(np.asarray(b), self.sat_px, self.sat_px), sat_w, sat_h) for b in rec.boxes]
         return LocalizationResult(box=[float(x) for x in boxes[-1]], views=list(rec.views),

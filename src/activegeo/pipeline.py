@@ -86,16 +86,18 @@ class Workspace:
 
     def __init__(self, out: str | Path, preset: str, seed: int = 0, workers: int = 2,
                  log: StageLog | None = None, progress: bool = True, data: str | Path | None = None,
-                 reid: bool = True, pose_prior: bool = True):
+                 reid: bool = True, pose_prior: bool = True, epipolar: bool = True):
         """``data``: the dataset folder when it is not ``OUT/data`` (the seeds table trains
         every seed on the first seed's data).  ``reid``: MoPT localizers use the view-robust
         encoder (ours: ``image_backbone=dual`` with this workspace's encoder run, and the
         re-identification auxiliary in stage multiview); False = the paper's plain encoder.
         ``pose_prior``: the episodes of the oracle, SFT's and GRPO's selection, GRPO's rollouts
         and the evaluations add each prompt's pose prior to the satellite map (ours,
-        :mod:`activegeo.geometry.pose_prior`); False = the paper's localizer alone."""
+        :mod:`activegeo.geometry.pose_prior`); False = the paper's localizer alone.
+        ``epipolar`` (with the pose prior): every later view's re-id match adds the prompt's
+        epipolar band there (ours, ``PosePrior.view_log_prior``)."""
         self.out, self.preset, self.seed, self.workers = Path(out), preset, seed, workers
-        self.reid, self.pose_prior = reid, pose_prior
+        self.reid, self.pose_prior, self.epipolar = reid, pose_prior, pose_prior and epipolar
         self._data = Path(data) if data is not None else self.out / "data"
         self.log = log or StageLog()
         self.progress = progress
@@ -189,8 +191,9 @@ class Workspace:
                               model={"architecture": architecture})
 
     def _policy_stage(self, overrides: dict) -> dict:
-        """An oracle / SFT / GRPO config's overrides, with this workspace's pose prior unless given."""
-        return {"pose_prior": self.pose_prior, **overrides}
+        """An oracle / SFT / GRPO config's overrides, with this workspace's pose prior and
+        epipolar band unless given."""
+        return {"pose_prior": self.pose_prior, "epipolar": self.epipolar, **overrides}
 
     def oracle(self, name: str, localizer: str, **overrides) -> Path:
         from activegeo.train.common import run_key
@@ -228,7 +231,7 @@ class Workspace:
         """Evaluate (or reuse) ``policy`` -> its metrics.json contents plus ``name``.
 
         ``policy`` is a built-in name or the name of a policy run of this workspace;
-        ``pose_prior`` None = the workspace's.
+        ``pose_prior`` None = the workspace's (with its epipolar band); False = neither.
         """
         from activegeo.data.dataset import GeoDataset
         from activegeo.eval.policies import BUILTIN, make_policy
@@ -240,6 +243,7 @@ class Workspace:
         out = self.eval_path(name)
         limit = max_episodes or EVAL_EPISODES.get(self.preset, {}).get(split)
         prior = self.pose_prior if pose_prior is None else pose_prior
+        band = self.epipolar and prior
         # what the numbers depend on (the label and extra columns are presentation)
         key = settings_key(without_unset({
             "split": split, "prompt": prompt, "seed": self.seed, "max_episodes": limit,
@@ -247,7 +251,7 @@ class Workspace:
             "policy": policy if policy in BUILTIN else input_identity(self.run_path(policy)),
             "k": str(k) if policy == "fixed-k" else None,
             "precision": resolve_precision("auto", "cpu"),  # evaluations load on the CPU
-            "pose_prior": prior}))
+            "pose_prior": prior, "epipolar": band}))
         if self._matches(f"eval {name}", out, key) and (out / "metrics.json").is_file():
             self.log.run(f"eval {name}", True, lambda: None)
             return {**read_json(out / "metrics.json"), "name": name}
@@ -269,10 +273,12 @@ class Workspace:
             engine_policy, desc = make_policy(pol, loc, tok, self.data, k, self.seed, prompt)
             t0 = time.time()
             metrics, records = evaluate(loc, tok, ds, engine_policy, prompt, cache=self._caches[cache_key],
-                                        max_episodes=limit, precision=precision, pose_prior=prior)
+                                        max_episodes=limit, precision=precision, pose_prior=prior,
+                                        epipolar=band)
             config = without_unset({"split": split, "prompt": prompt, "localizer": str(self.run_path(localizer)),
                                     "data": str(self.data), "seed": self.seed, "max_episodes": limit,
-                                    "precision_resolved": precision, "pose_prior": prior, **desc})
+                                    "precision_resolved": precision, "pose_prior": prior,
+                                    "epipolar": band, **desc})
             metrics = {"split": split, "prompt": prompt, **desc, "label": label or name, **(extra or {}),
                        **metrics, "seconds": round(time.time() - t0, 2)}
             write_results(out, metrics, records, config)

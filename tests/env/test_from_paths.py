@@ -73,3 +73,22 @@ def test_envs_from_paths_with_the_pose_prior_add_each_prompt_s_prior(tiny_datase
     vec = ActiveGeoVectorEnv.from_paths(tiny_dataset, localizer_run, num_envs=2, pose_prior=True)
     vec.reset(seed=0)
     assert vec._batch.prior is not None
+
+
+def test_envs_from_paths_with_the_epipolar_band_carry_each_prompt_s_bands(tiny_dataset, localizer_run):
+    from activegeo.env import ActiveGeoEnv
+    from activegeo.env.world import load_world
+
+    world = load_world(tiny_dataset, localizer_run, "train", "P+B+L", pose_prior=True, epipolar=True)
+    gh, gw = world.localizer.view_grid
+    assert world.view_log_prior.shape == (len(world.episodes), world.angles_deg.shape[0], gh * gw)
+    assert load_world(tiny_dataset, localizer_run, "train", "P+B+L", pose_prior=True).view_log_prior is None
+    with pytest.raises(UserError, match="needs the pose prior"):
+        load_world(tiny_dataset, localizer_run, "train", "P+B+L", epipolar=True)
+    env = ActiveGeoEnv.from_paths(tiny_dataset, localizer_run, sequential=True, pose_prior=True, epipolar=True)
+    assert torch.equal(env.view_log_prior, world.view_log_prior)
+    env.reset(seed=0)
+    assert torch.equal(env._batch.band[0], world.view_log_prior[0])
+    vec = ActiveGeoVectorEnv.from_paths(tiny_dataset, localizer_run, num_envs=2, pose_prior=True, epipolar=True)
+    vec.reset(seed=0)
+    assert vec._batch.band is not None

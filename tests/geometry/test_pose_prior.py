@@ -56,3 +56,34 @@ def test_satellite_extent_comes_from_the_split_s_generator_and_real_data_has_non
     assert satellite_extent_m(manifest, "zeroshot") == 140.0
     assert satellite_extent_m(None, "test") is None
     assert satellite_extent_m({"format": "university-1652"}, "test") is None
+
+
+def test_the_prompt_s_band_in_its_own_view_is_its_point_hand_worked():
+    # the ray through a pixel projects, in the camera that took it, onto that pixel: the band
+    # degenerates to the point, and the cell (3, 3) of an 8 x 8 grid (centre 0.4375, 0.4375) is
+    # sqrt(2) / 16 from the image centre: log-weight -(2 / 256) / (2 * 0.05**2) = -1.5625
+    bands = PRIOR.view_log_prior(torch.tensor([1]), torch.tensor([[0.5, 0.5]]), (8, 8))
+    assert bands.shape == (1, PRIOR.grid.num_views, 64) and bands.dtype == torch.float32
+    own = bands[0, 0]
+    assert own[3 * 8 + 3].item() == pytest.approx(-1.5625, rel=1e-5)
+    assert own.max().item() == pytest.approx(-1.5625, rel=1e-5)  # four cells touch the centre
+    assert own[0].item() == pytest.approx(-2 * (0.5 - 1 / 16) ** 2 / (2 * 0.05**2), rel=1e-5)
+
+
+@pytest.mark.parametrize(("first", "later"), [(1, 20), (7, 40), (30, 2), (54, 9)])
+def test_a_point_on_the_ray_below_the_height_bound_lies_on_the_band_of_every_later_view(first, later):
+    point = np.array([[7.0, -12.0, 4.0]])  # world xyz, 4 m up
+    uv, _ = PRIOR.grid.pose(first).project(point, image_px=1)
+    target, _ = PRIOR.grid.pose(later).project(point, image_px=1)
+    fine = (64, 64)  # cells of 1/64: the cell holding the point's image is within half a diagonal
+    band = PRIOR.view_log_prior(torch.tensor([first]), torch.tensor(uv), fine)[0, later - 1]
+    cell = int(target[0, 1] * 64) * 64 + int(target[0, 0] * 64)
+    assert band[cell].item() >= -(2 * (0.5 / 64) ** 2) / (2 * PRIOR.band_sigma**2) - 1e-6
+    # and the band is narrow: most of the view is far from it
+    assert (band < -10).float().mean() > 0.5
+
+
+def test_a_band_row_without_a_prompt_point_adds_nothing():
+    bands = PRIOR.view_log_prior(torch.tensor([1, 3]), torch.tensor([[math.nan, math.nan], [0.5, 0.5]]), (4, 4))
+    assert torch.equal(bands[0], torch.zeros(PRIOR.grid.num_views, 16))
+    assert (bands[1] < 0).any()

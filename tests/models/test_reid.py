@@ -107,3 +107,21 @@ def test_the_target_slot_scores_the_satellite_cell_that_matches_it():
     q = loc._with_slot(torch.zeros(1, 2, 16), emb[0, 7])  # the slot equals cell 7's embedding
     out = loc.decode(q, torch.zeros(1, 2, dtype=torch.bool), sat)
     assert int(out["sat_attn"].argmax()) == 7
+
+
+def test_a_view_log_prior_of_zeros_changes_nothing_and_a_sharp_one_makes_attn_mv_read_that_cell():
+    loc = _dual_localizer()
+    views = loc.encode_views(torch.rand(6, 3, 40, 40)).view(3, 2, 25, -1)
+    tokens, pad = torch.randn(3, 2, 16), torch.zeros(3, 2, dtype=torch.bool)
+    q1 = loc.init_query(tokens, pad, views[:, 0])
+    plain, attn = loc.update_query(q1, pad, views[:, 1], need_weights=True)
+    zeros, _ = loc.update_query(q1, pad, views[:, 1], need_weights=True, view_log_prior=torch.zeros(3, 25))
+    torch.testing.assert_close(zeros, plain)
+    cell = 7
+    sharp = torch.full((3, 25), -1e4)
+    sharp[:, cell] = 0.0
+    q2, attn = loc.update_query(q1, pad, views[:, 1], need_weights=True, view_log_prior=sharp)
+    assert (attn.argmax(1) == cell).all()
+    # the re-id match found the embedding at that cell: the slot gained exactly it
+    emb = views[:, 1, cell, 16:]
+    torch.testing.assert_close(q2[:, 2, :8] - q1[:, 2, :8], emb / emb.norm(dim=1, keepdim=True), atol=1e-5, rtol=0)

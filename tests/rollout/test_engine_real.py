@@ -92,3 +92,26 @@ def test_restarting_rows_of_a_batch_with_a_prior_needs_their_prior():
     batch.restart(rows, [eps[0]], tokens[:1].detach(), pad[:1], torch.zeros(1, 36))
     # row 1 now runs episode 0 (batch 1 vs batch 2 kernels: equal to rounding)
     assert torch.allclose(torch.tensor(batch.records[1].boxes), torch.tensor(batch.records[0].boxes), atol=1e-3)
+
+
+def test_each_read_view_gets_its_own_band_and_restarted_rows_need_theirs():
+    loc, cache, eps, prompt = _world(n_scenes=1, per_scene=2)
+    tokens, pad = loc.encode_prompt(prompt)
+    n = loc.view_grid[0] * loc.view_grid[1]
+    bands = torch.zeros(2, M, n)
+    bands[:, 2, 5] = -1e4  # view 3 of both rows: all but rule out cell 5
+    bands[1, 3] = -50.0 * torch.arange(n)  # view 4 of row 1: a steep ramp
+    batch = EpisodeBatch(loc, cache, eps, tokens.detach(), pad.clone(), SAT, view_log_prior=bands)
+    rows, views = torch.tensor([0, 1]), torch.tensor([3, 4])
+    before = batch.Q.clone()
+    batch.observe(rows, views)
+    with torch.no_grad():
+        for r, v in zip(rows.tolist(), views.tolist(), strict=True):
+            expect = loc.update_query(before[r:r + 1], batch.pad[r:r + 1], cache.get(eps[r].scene).views[v - 1][None],
+                                      view_log_prior=bands[r:r + 1, v - 1])
+            torch.testing.assert_close(batch.Q[r:r + 1], expect, atol=1e-5, rtol=1e-5)
+            plain = loc.update_query(before[r:r + 1], batch.pad[r:r + 1], cache.get(eps[r].scene).views[v - 1][None])
+            assert not torch.allclose(batch.Q[r:r + 1], plain, atol=1e-4)
+    with pytest.raises(ValueError, match="view_log_prior"):
+        batch.restart(torch.tensor([1]), [eps[0]], tokens[:1].detach(), pad[:1])
+    batch.restart(torch.tensor([1]), [eps[0]], tokens[:1].detach(), pad[:1], view_log_prior=bands[:1])

@@ -44,11 +44,13 @@ def _run(args: argparse.Namespace) -> int:
     cache = FeatureCache(loc, ds, device, disk_dir=cfg.cache_dir, max_in_memory=cfg.max_cached_scenes,
                          precision=precision)
     metrics, records = evaluate(loc, tok, ds, policy, cfg.prompt, cache=cache, batch_size=cfg.batch_size,
-                                max_episodes=cfg.max_episodes, precision=precision, pose_prior=cfg.pose_prior)
+                                max_episodes=cfg.max_episodes, precision=precision, pose_prior=cfg.pose_prior,
+                                epipolar=cfg.epipolar)
     config = without_unset({"split": cfg.split, "prompt": cfg.prompt, "localizer": cfg.localizer,
                             "data": cfg.data, "seed": cfg.seed, "batch_size": cfg.batch_size,
                             "precision": cfg.precision, "precision_resolved": precision,
-                            "max_episodes": cfg.max_episodes, "pose_prior": cfg.pose_prior, **desc})
+                            "max_episodes": cfg.max_episodes, "pose_prior": cfg.pose_prior,
+                            "epipolar": cfg.epipolar, **desc})
     metrics = {"split": cfg.split, "prompt": cfg.prompt, **desc, **metrics,
                "seconds": round(time.time() - t0, 2)}
     path = write_results(Path(cfg.out), metrics, records, config)

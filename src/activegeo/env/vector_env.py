@@ -25,7 +25,7 @@ from gymnasium.vector.utils import batch_space
 
 from activegeo.env.gym_env import observation_space
 from activegeo.env.world import load_world
-from activegeo.rollout.engine import MAX_OBSERVATIONS, STOP, EpisodeBatch, EpisodeSpec
+from activegeo.rollout.engine import MAX_OBSERVATIONS, STOP, EpisodeBatch, EpisodeSpec, prior_rows
 from activegeo.rollout.rewards import RewardConfig, continue_reward
 
 
@@ -52,13 +52,15 @@ class ActiveGeoVectorEnv(VectorEnv):
         angles_deg: np.ndarray | None = None,
         sequential: bool = False,
         sat_log_prior: torch.Tensor | None = None,
+        view_log_prior: torch.Tensor | None = None,
     ):
         if not episodes or any(e.gt_box is None for e in episodes):
             raise ValueError("the environment needs episodes with ground-truth boxes")
         if num_envs < 1 or (sequential and len(episodes) < num_envs):
             raise ValueError(f"num_envs={num_envs} needs 1..{len(episodes)} envs for {len(episodes)} episodes")
         self.loc, self.cache, self.prompt = localizer, cache, prompt
-        self.sat_log_prior = sat_log_prior  # (len(episodes), Ns) or None: see EpisodeBatch
+        # (len(episodes), Ns) and (len(episodes), M, N), each or None: see EpisodeBatch
+        self.sat_log_prior, self.view_log_prior = sat_log_prior, view_log_prior
         self.episodes, self.sat_px, self.max_obs = list(episodes), sat_px, max_obs
         self.reward_cfg, self.angles_deg = reward or RewardConfig(), angles_deg
         if self.reward_cfg.lam_move and angles_deg is None:
@@ -77,12 +79,13 @@ class ActiveGeoVectorEnv(VectorEnv):
     @classmethod
     def from_paths(cls, data: str | Path, localizer: str | Path, num_envs: int = 8, split: str = "train",
                    prompt: str = "P+B+L", lam: float = 0.01, lam_move: float = 0.0, delta_rho: bool = True,
-                   max_episodes: int | None = None, device: str = "cpu", pose_prior: bool = False, **kw) -> ActiveGeoVectorEnv:
+                   max_episodes: int | None = None, device: str = "cpu", pose_prior: bool = False,
+                   epipolar: bool = False, **kw) -> ActiveGeoVectorEnv:
         """Dataset root + localizer run folder -> vector env (see :func:`activegeo.env.world.load_world`)."""
-        w = load_world(data, localizer, split, prompt, max_episodes, device, pose_prior)
+        w = load_world(data, localizer, split, prompt, max_episodes, device, pose_prior, epipolar)
         return cls(w.localizer, w.cache, w.episodes, w.prompt, w.sat_px, num_envs,
                    RewardConfig(lam, lam_move, delta_rho), angles_deg=w.angles_deg,
-                   sat_log_prior=w.sat_log_prior, **kw)
+                   sat_log_prior=w.sat_log_prior, view_log_prior=w.view_log_prior, **kw)
 
     # --- episodes ---------------------------------------------------------------------------
     def _draw(self, envs: np.ndarray) -> np.ndarray:
@@ -98,14 +101,14 @@ class ActiveGeoVectorEnv(VectorEnv):
         with torch.no_grad():
             return self.loc.encode_prompt(self.prompt.take(torch.as_tensor(index)))
 
-    def _prior(self, index: np.ndarray) -> torch.Tensor | None:
-        return None if self.sat_log_prior is None else self.sat_log_prior[torch.as_tensor(index)]
+    def _prior(self, index: np.ndarray) -> dict[str, torch.Tensor | None]:
+        return prior_rows(index, self.sat_log_prior, self.view_log_prior)
 
     def _new_batch(self) -> EpisodeBatch:
         index = self._draw(np.arange(self.num_envs))
         tokens, pad = self._prompt(index)
         return EpisodeBatch(self.loc, self.cache, [self.episodes[i] for i in index], tokens, pad,
-                            self.sat_px, self.max_obs, sat_log_prior=self._prior(index))
+                            self.sat_px, self.max_obs, **self._prior(index))
 
     # --- observations -----------------------------------------------------------------------
     def action_masks(self) -> np.ndarray:
@@ -158,7 +161,7 @@ class ActiveGeoVectorEnv(VectorEnv):
             index = self._draw(restart)
             tokens, pad = self._prompt(index)
             b.restart(torch.as_tensor(restart), [self.episodes[i] for i in index], tokens, pad,
-                      self._prior(index))
+                      **self._prior(index))
         invalid = np.zeros(n, dtype=np.bool_)
         invalid[rows] = ~legal
         self._autoreset = terminated

@@ -60,6 +60,9 @@ class EvalConfig:
     pose_prior: bool = False
     """Add the prompt's pose prior to the satellite map (ours, needs a manifest with camera poses):
     where the prompt's pixel of the initial view can lie on the satellite (geometry.pose_prior)."""
+    epipolar: bool = False
+    """With the pose prior, also search each later view along the prompt's epipolar band
+    (ours: the prompt's ray seen from that view, ``PosePrior.view_log_prior``)."""
 
 
 ZEROSHOT_PROMPTS = ("P", "B", "P+B")
@@ -98,7 +101,7 @@ def miou_by_step(records: Sequence[EpisodeRecord], max_steps: int = 7) -> list[f
 def evaluate(loc, tokenizer, ds: GeoDataset, policy, prompt: str = "P+B+L",
              cache: FeatureCache | None = None, batch_size: int = 256,
              max_episodes: int | None = None, episodes: Sequence[Episode] | None = None,
-             precision: str = "auto", pose_prior: bool = False):
+             precision: str = "auto", pose_prior: bool = False, epipolar: bool = False):
     """Run ``policy`` on the episodes of ``ds`` -> (metrics dict, records); each record holds
     its ``target``, ``gt_box`` (xyxy satellite pixels) and the ``prompt`` parts it used.
 
@@ -111,6 +114,8 @@ def evaluate(loc, tokenizer, ds: GeoDataset, policy, prompt: str = "P+B+L",
     :mod:`activegeo.utils.precision`), also that of a cache made here.  ``pose_prior``: every
     decode adds the prompt's :class:`~activegeo.geometry.pose_prior.PosePrior` (its point, else
     its box centre, in the initial view); UserError when the dataset records no camera poses.
+    ``epipolar`` (with ``pose_prior``): every later view's re-id match adds the prompt's
+    epipolar band in that view.
     """
     parse_prompt_spec(prompt)
     device = next(loc.parameters()).device
@@ -121,10 +126,10 @@ def evaluate(loc, tokenizer, ds: GeoDataset, policy, prompt: str = "P+B+L",
     specs = episode_specs(ds, eps)
     batch = prompt_batch(ds, eps, tokenizer, prompt)
     sat_px = int(ds.load_satellite(eps[0].scene).shape[1])
-    prior = prompt_pose_prior(ds, loc, eps, batch) if pose_prior else None
+    priors = prompt_priors(ds, loc, eps, batch, pose_prior, epipolar)
     with torch.no_grad():
         records = run_episodes(loc, cache, specs, batch, policy, sat_px, batch_size=batch_size,
-                               precision=precision, sat_log_prior=prior)
+                               precision=precision, **priors)
     for rec, parts in zip(records, batch.parts(), strict=True):
         rec.prompt = parts
     metrics = summarize([r.final_iou for r in records], [r.num_views for r in records])
@@ -141,15 +146,24 @@ def evaluate(loc, tokenizer, ds: GeoDataset, policy, prompt: str = "P+B+L",
     return metrics, records
 
 
-def prompt_pose_prior(ds: GeoDataset, loc, episodes: Sequence[Episode], prompt: PromptBatch) -> torch.Tensor:
-    """(len(episodes), Ns) log-prior over the localizer's satellite cells from each prompt's
-    place in its initial view and that view's camera pose."""
+def prompt_priors(ds: GeoDataset, loc, episodes: Sequence[Episode], prompt: PromptBatch,
+                  pose_prior: bool, epipolar: bool = False) -> dict[str, torch.Tensor | None]:
+    """The engine's prior arguments from each prompt's place in its initial view and that view's
+    camera pose: with ``pose_prior``, ``sat_log_prior`` (len(episodes), Ns) over the localizer's
+    satellite cells, and with ``epipolar`` too, ``view_log_prior`` (len(episodes), M, N) over
+    every view's cells; None where off.  UserError for ``epipolar`` alone (the band is the pose
+    prior's ray) or a dataset without camera poses."""
+    if not pose_prior:
+        if epipolar:
+            raise UserError("the epipolar band needs the pose prior (--pose-prior)")
+        return {"sat_log_prior": None, "view_log_prior": None}
     try:
         prior = pose_prior_for(ds, loc.sat_grid)
     except ValueError as exc:
         raise UserError(str(exc)) from None
-    views = torch.tensor([e.initial_view for e in episodes])
-    return prior.log_prior(views, prompt.location())
+    views, where = torch.tensor([e.initial_view for e in episodes]), prompt.location()
+    bands = prior.view_log_prior(views, where, loc.view_grid) if epipolar else None
+    return {"sat_log_prior": prior.log_prior(views, where), "view_log_prior": bands}
 
 
 def write_results(out: str | Path, metrics: dict, records: Sequence[EpisodeRecord], config: dict) -> Path:

@@ -9,6 +9,12 @@ near side of the object).  :class:`PosePrior` turns a track into log-probabiliti
 satellite cells, a Gaussian tube of width ``sigma_m`` around it: one view says along which
 line the target is, a second view from another azimuth says where on that line.
 
+The same ray seen from another camera is the prompt's *epipolar band*:
+:meth:`PosePrior.view_log_prior` projects the ray's stretch between heights 0 and
+``max_height_m`` into a later view and scores that view's cells by their distance to it
+(``band_sigma`` image widths), so re-identifying the target in the later view only has to
+choose among the cells the first view allows.
+
 World frame as in :mod:`activegeo.geometry.viewpoints`: x east, y north, metres, origin at
 the scene centre; the satellite is a north-up square of side ``extent_m`` centred there.
 """
@@ -37,6 +43,9 @@ class PosePrior:
     max_height_m: float = 9.0
     beyond_m: float = 6.0
     sigma_m: float = 4.0
+    band_sigma: float = 0.05
+    """Epipolar band width in image widths: the later view's target point is off the first
+    view's ray by up to half the object (2.5-7.5 m, 0.02-0.07 widths at 110 m)."""
 
     def ground_track(self, view_id: int, xy: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
         """Viewpoint id, normalized drone-image point (x right, y down, 0..1) -> the track's
@@ -80,6 +89,41 @@ class PosePrior:
             dist2 = ((centres - (a + t[:, None] * ab)) ** 2).sum(1)
             out[i] = torch.log_softmax(torch.from_numpy(-dist2 / (2 * self.sigma_m**2)), 0).float()
         return out
+
+
+    def view_log_prior(self, first_view: torch.Tensor, xy: torch.Tensor, cell_grid: tuple[int, int]) -> torch.Tensor:
+        """The epipolar bands: (R,) viewpoint ids of the prompted views, (R, 2) their normalized
+        prompt points (NaN = unknown) -> (R, M, gh * gw) float32 log-weights over the cells of
+        every view 1..M of the grid (row-major, ``cell_grid`` = (gh, gw)): minus the squared
+        distance of each cell centre to the ray stretch projected into that view (a segment),
+        over ``2 band_sigma**2`` (0 on the band).  A row with an unknown point or a ray at or
+        above the horizon, and a view with the stretch partly behind it, are all zeros (add nothing)."""
+        gh, gw = cell_grid
+        ys, xs = np.meshgrid((np.arange(gh) + 0.5) / gh, (np.arange(gw) + 0.5) / gw, indexing="ij")
+        centres = np.stack([xs.ravel(), ys.ravel()], 1)  # (N, 2) normalized x right, y down
+        poses = self.grid.poses()
+        rot = np.stack([q.rotation for q in poses])  # (M, 3, 3)
+        pos = np.stack([q.position for q in poses])  # (M, 3)
+        focal = np.array([0.5 / math.tan(math.radians(q.fov_deg) / 2) for q in poses])  # image widths
+        views = first_view.numpy().astype(int) - 1
+        p = xy.double().numpy()
+        rays = np.einsum("rji,rj->ri", rot[views], np.stack([(p[:, 0] - 0.5) / focal[views],
+                                                             (p[:, 1] - 0.5) / focal[views],
+                                                             np.ones(len(views))], 1))  # (R, 3)
+        ok = np.isfinite(rays).all(1) & (np.nan_to_num(rays[:, 2]) < -1e-9)
+        origin, ray = pos[views[ok]], rays[ok]
+        heights = np.array([0.0, self.max_height_m])
+        ends = origin[:, None] + ((heights - origin[:, 2:3]) / ray[:, 2:3])[..., None] * ray[:, None]  # (R', 2, 3)
+        cam = np.einsum("mij,rmkj->rmki", rot, ends[:, None] - pos[None, :, None])  # (R', M, 2, 3)
+        ahead = (cam[..., 2] > 1e-6).all(2)  # (R', M)
+        uv = cam[..., :2] / np.where(cam[..., 2:] > 1e-6, cam[..., 2:], 1.0) * focal[:, None, None] + 0.5
+        start, seg = uv[:, :, 0], uv[:, :, 1] - uv[:, :, 0]  # (R', M, 2)
+        rel = centres[None, None] - start[:, :, None]  # (R', M, N, 2)
+        t = np.clip((rel * seg[:, :, None]).sum(-1) / np.maximum((seg**2).sum(-1), 1e-12)[..., None], 0.0, 1.0)
+        d2 = ((rel - t[..., None] * seg[:, :, None]) ** 2).sum(-1)  # (R', M, N)
+        out = np.zeros((len(views), len(poses), gh * gw))
+        out[ok] = np.where(ahead[..., None], -d2 / (2 * self.band_sigma**2), 0.0)
+        return torch.from_numpy(out).float()
 
 
 def satellite_extent_m(manifest: dict | None, split: str) -> float | None:

@@ -66,12 +66,14 @@ class Localizer(nn.Module):
         num_queries: int,
         decoder_layers: int,
         sat_grid: tuple[int, int],
+        view_grid: tuple[int, int] | None = None,
         reuse_init_for_mv: bool = False,
         reid_dim: int = 0,
     ):
         super().__init__()
         self.uav_encoder, self.sat_encoder, self.prompt_encoder = uav_encoder, sat_encoder, prompt_encoder
         self.d, self.num_queries, self.sat_grid = d, num_queries, tuple(sat_grid)
+        self.view_grid = None if view_grid is None else tuple(view_grid)  # (rows, cols) of a view's tokens
         self.reuse_init_for_mv = reuse_init_for_mv
         self.reid_dim = reid_dim
         if reid_dim:
@@ -173,19 +175,26 @@ class Localizer(nn.Module):
             q = self._with_slot(q, target)
         return (q, logits) if need_grounding else q
 
-    def update_query(self, q, prompt_pad, view_tokens, need_weights: bool = False):
+    def update_query(self, q, prompt_pad, view_tokens, need_weights: bool = False, view_log_prior=None):
         """Attn_mv (Attn_init in the reuse ablation): Q_{t-1} + view (B, N, d [+ e]) -> Q_t.
 
         With re-id, the view is first searched for the target slot's embedding; the log of
         that match biases Attn_mv, and the matched embedding joins the slot.  With
         ``need_weights`` -> (Q_t, view_attn (B, N)): the attention over the view's cells,
-        averaged over heads and the real prompt tokens (where the model looks for the target)."""
+        averaged over heads and the real prompt tokens (where the model looks for the target).
+
+        ``view_log_prior`` (B, N): log-weights over the view's cells from outside the model (the
+        epipolar band of the first prompt, :meth:`PosePrior.view_log_prior`), added to the
+        re-id match (or, without re-id, to Attn_mv's attention logits)."""
         block = self.attn_init if self.reuse_init_for_mv else self.attn_mv
         view, emb = self._split(view_tokens)
         qp, target = self._slot(q, prompt_pad)
-        bias = None
+        bias = view_log_prior
         if emb is not None:
-            match = torch.log_softmax(self._match(emb, target), dim=-1)  # (B, N)
+            logits = self._match(emb, target)
+            if view_log_prior is not None:
+                logits = logits + view_log_prior.float()
+            match = torch.log_softmax(logits, dim=-1)  # (B, N)
             bias = self.reid_view_weight * match
             found = F.normalize((match.exp()[:, None, :] @ emb.float())[:, 0], dim=-1)
             if self.mv_gate is not None:
@@ -391,7 +400,8 @@ def build_localizer(**numbers) -> Localizer:
     prompt = PromptEncoder(d, build_text_encoder(cfg["text_backbone"], d, **kw), cfg["fourier_freqs"])
     loc = Localizer(uav, sat, prompt, d=d, heads=cfg["heads"], ffn=cfg["ffn"],
                     num_queries=cfg["num_queries"], decoder_layers=cfg["decoder_layers"],
-                    sat_grid=sat.grid(cfg["sat_px"]), reuse_init_for_mv=cfg["reuse_init_for_mv"],
+                    sat_grid=sat.grid(cfg["sat_px"]), view_grid=uav.grid(cfg["uav_px"]),
+                    reuse_init_for_mv=cfg["reuse_init_for_mv"],
                     reid_dim=cfg["reid_dim"] if cfg["image_backbone"] == "dual" else 0)
     loc.config = cfg
     if mv_gate:

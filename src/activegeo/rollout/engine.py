@@ -43,7 +43,7 @@ from activegeo.rollout.records import (
 from activegeo.utils.precision import autocast, to_fp32
 
 __all__ = ["MAX_OBSERVATIONS", "STOP", "Decision", "DecisionRecord", "EpisodeBatch", "EpisodeRecord", "EpisodeSpec",
-           "Policy", "Privileged", "StepContext", "pad_prompt", "run_episodes"]
+           "Policy", "Privileged", "StepContext", "pad_prompt", "prior_rows", "run_episodes"]
 
 
 class EpisodeBatch:
@@ -54,6 +54,9 @@ class EpisodeBatch:
     localizer is frozen whenever the engine runs.  ``sat_log_prior`` (B, Ns): log-weights over
     satellite cells from outside the localizer (e.g. :class:`~activegeo.geometry.pose_prior.PosePrior`
     of the prompt), added to every decode of the row's map (``Localizer.decode``).
+    ``view_log_prior`` (B, M, N): log-weights over the cells of each of the M views (the
+    prompt's epipolar bands, ``PosePrior.view_log_prior``), added to the re-id match of every
+    later view the row reads (``Localizer.update_query``).
     """
 
     def __init__(
@@ -68,6 +71,7 @@ class EpisodeBatch:
         lookahead_chunk: int = 2048,
         precision: str = "fp32",
         sat_log_prior: torch.Tensor | None = None,
+        view_log_prior: torch.Tensor | None = None,
     ):
         self.loc, self.cache = localizer, cache
         self.precision = precision
@@ -82,7 +86,9 @@ class EpisodeBatch:
         B, M = len(self.episodes), self.available.shape[1]
         self.num_views = M
         self.pad = prompt_pad.to(dev)
-        self.prior = None if sat_log_prior is None else sat_log_prior.float().to(dev)
+        # copies: restart() writes rows of them, never the caller's tensors
+        self.prior = None if sat_log_prior is None else sat_log_prior.to(dev, torch.float32, copy=True)
+        self.band = None if view_log_prior is None else view_log_prior.to(dev, torch.float32, copy=True)
         self.observed = torch.zeros(B, M, dtype=torch.bool, device=dev)
         self.n_obs = torch.zeros(B, dtype=torch.long, device=dev)
         self.live = torch.ones(B, dtype=torch.bool, device=dev)
@@ -103,13 +109,15 @@ class EpisodeBatch:
             self._decode(rows, init, first=True)
 
     def restart(self, rows: torch.Tensor, episodes: Sequence[EpisodeSpec], prompt_tokens: torch.Tensor,
-                prompt_pad: torch.Tensor, sat_log_prior: torch.Tensor | None = None) -> None:
+                prompt_pad: torch.Tensor, sat_log_prior: torch.Tensor | None = None,
+                view_log_prior: torch.Tensor | None = None) -> None:
         """Start new ``episodes`` in ``rows`` (R,) long, e.g. finished ones (a vector env's
         reset): their history, query and record start over; the other rows are untouched.
 
         ``prompt_tokens`` (R, P', d), ``prompt_pad`` (R, P') from ``loc.encode_prompt``; a
         width P' that differs from the batch's is padded (padding tokens change nothing).
-        ``sat_log_prior`` (R, Ns): the new rows' prior, for a batch made with one."""
+        ``sat_log_prior`` (R, Ns), ``view_log_prior`` (R, M, N): the new rows' priors, for a
+        batch made with them."""
         if len(rows) == 0:
             return
         episodes = list(episodes)
@@ -117,6 +125,8 @@ class EpisodeBatch:
             raise ValueError("this batch has ground truth: restarted episodes need gt_box too")
         if (sat_log_prior is None) != (self.prior is None):
             raise ValueError("restarted episodes need a sat_log_prior exactly when the batch has one")
+        if (view_log_prior is None) != (self.band is None):
+            raise ValueError("restarted episodes need a view_log_prior exactly when the batch has one")
         init = self._initial_views(episodes)
         for r, e in zip(rows.tolist(), episodes, strict=True):
             self.episodes[r] = e
@@ -136,6 +146,8 @@ class EpisodeBatch:
         self.pad[rows] = pad
         if self.prior is not None:
             self.prior[rows] = sat_log_prior.float().to(dev)
+        if self.band is not None:
+            self.band[rows] = view_log_prior.float().to(dev)
         with torch.no_grad(), self._amp():
             self.Q[rows] = self.loc.init_query(tokens, pad, self._view_tokens(rows, init)).float()
             self._decode(rows, init)
@@ -178,6 +190,12 @@ class EpisodeBatch:
         """``decode``'s prior argument for ``rows``; none without a prior (the passive
         baselines' decoders take no prior)."""
         return {} if self.prior is None else {"sat_log_prior": self.prior[rows]}
+
+    def _read_view(self, rows: torch.Tensor, view_ids: torch.Tensor) -> torch.Tensor:
+        """Q of ``rows`` (R,) after reading views ``view_ids`` (R,), with the rows' bands if any."""
+        # without bands the call is the plain one (localizers without the argument still work)
+        band = {} if self.band is None else {"view_log_prior": self.band[rows, view_ids - 1]}
+        return self.loc.update_query(self.Q[rows], self.pad[rows], self._view_tokens(rows, view_ids), **band)
 
     def _boxes_px(self, out: dict) -> tuple[torch.Tensor, torch.Tensor]:
         box, score = top_box(out)
@@ -225,7 +243,7 @@ class EpisodeBatch:
                     r = rows[p[:, 0]]
                     v = candidates[p[:, 0], p[:, 1]]
                     with self._amp():
-                        q = self.loc.update_query(self.Q[r], self.pad[r], self._view_tokens(r, v))
+                        q = self._read_view(r, v)
                         out = to_fp32(self.loc.decode(q, self.pad[r], self.sat[s : s + 1], **self._prior(r)))
                     xyxy, _ = self._boxes_px(out)
                     result[p[:, 0], p[:, 1]] = bx.iou(xyxy, self.gt[r])
@@ -238,7 +256,7 @@ class EpisodeBatch:
             return
         with torch.no_grad():
             with self._amp():
-                q = self.loc.update_query(self.Q[rows], self.pad[rows], self._view_tokens(rows, view_ids))
+                q = self._read_view(rows, view_ids)
             self.Q[rows] = q.float()
             self._decode(rows, view_ids)
 
@@ -322,6 +340,15 @@ def pad_prompt(tokens: torch.Tensor, pad: torch.Tensor, width: int) -> tuple[tor
     return tokens, torch.cat([pad, pad.new_ones(pad.shape[0], extra)], dim=1)
 
 
+def prior_rows(index, sat_log_prior: torch.Tensor | None = None,
+               view_log_prior: torch.Tensor | None = None) -> dict[str, torch.Tensor | None]:
+    """The engine's prior arguments for episodes ``index`` (indices, list or tensor) of
+    per-episode priors (``sat_log_prior`` (E, Ns), ``view_log_prior`` (E, M, N), each or None)."""
+    index = torch.as_tensor(index)
+    return {"sat_log_prior": None if sat_log_prior is None else sat_log_prior[index],
+            "view_log_prior": None if view_log_prior is None else view_log_prior[index]}
+
+
 def run_episodes(
     localizer,
     cache,
@@ -333,19 +360,20 @@ def run_episodes(
     batch_size: int = 256,
     precision: str = "fp32",
     sat_log_prior: torch.Tensor | None = None,
+    view_log_prior: torch.Tensor | None = None,
 ) -> list[EpisodeRecord]:
     """Run ``episodes`` (with ``prompt``, a PromptBatch with one row per episode; rows are
     taken with ``prompt.take``) to the end,
     ``batch_size`` at a time (1 = one episode at a time), and return their records in order.
     ``precision`` (resolved: fp32, bf16, fp16) is the localizer's forward precision;
-    ``sat_log_prior`` (len(episodes), Ns) or None: see :class:`EpisodeBatch`."""
+    ``sat_log_prior`` (len(episodes), Ns), ``view_log_prior`` (len(episodes), M, N) or None:
+    see :class:`EpisodeBatch`."""
     records: list[EpisodeRecord] = []
     for lo in range(0, len(episodes), batch_size):
         idx = list(range(lo, min(lo + batch_size, len(episodes))))
         with torch.no_grad(), autocast(precision, next(localizer.parameters()).device):
             tokens, pad = localizer.encode_prompt(prompt.take(torch.as_tensor(idx)))
-        prior = None if sat_log_prior is None else sat_log_prior[idx]
         batch = EpisodeBatch(localizer, cache, [episodes[i] for i in idx], tokens.float(), pad, sat_px,
-                             max_obs, precision=precision, sat_log_prior=prior)
+                             max_obs, precision=precision, **prior_rows(idx, sat_log_prior, view_log_prior))
         records.extend(batch.run(policy))
     return records

@@ -117,6 +117,9 @@ class GRPOConfig:
     pose_prior: bool = False
     """Add each prompt's pose prior to the satellite map in every episode (ours; the evaluation
     must use the same: ``activegeo eval --pose-prior``)."""
+    epipolar: bool = False
+    """With the pose prior, also search each later view along the prompt's epipolar band
+    (ours: the prompt's ray seen from that view, ``PosePrior.view_log_prior``)."""
     resume: bool = False
 
 
@@ -167,7 +170,7 @@ def rollout(loc, cache, eset: EpisodeSet, rows: list[int], policy: ActionPolicy,
     policy.eval()
     records = run_episodes(loc, cache, [eset.specs[i] for i in rep], eset.prompt.take(torch.tensor(rep)),
                            GroupSampler(policy, gens), eset.sat_px, batch_size=len(rep), precision=precision,
-                           sat_log_prior=eset.prior_rows(rep))
+                           **eset.prior_rows(rep))
     policy.train()
     return records
 
@@ -259,8 +262,7 @@ def train_grpo(cfg: GRPOConfig, ctx: DistContext | None = None, progress: bool =
     policy.load_state_dict(ref.state_dict())
     train = GeoDataset(cfg.data, "train")
     eset = episode_set(train, tok, select_episodes(train, cfg.max_episodes, cfg.seed), cfg.prompt, cfg.seed)
-    if cfg.pose_prior:
-        eset = eset.with_pose_prior(train, loc)
+    eset = eset.with_priors(train, loc, cfg.pose_prior, cfg.epipolar)
     iters_per_epoch = len(eset.specs) // (cfg.episodes_per_batch * ctx.world_size)
     if iters_per_epoch == 0:
         raise UserError(f"{len(eset.specs)} train episodes give no rollout batch of "
@@ -286,7 +288,7 @@ def train_grpo(cfg: GRPOConfig, ctx: DistContext | None = None, progress: bool =
         history, sft_val = extra["history"], extra["sft_val"]
     else:
         sft_val = closed_loop(loc, tok, val, val_eps, ref, cfg.val_prompt, val_cache, ctx, cfg.eval_batch,
-                              precision, cfg.pose_prior)
+                              precision, cfg.pose_prior, cfg.epipolar)
     if ctx.is_main:
         run.mkdir(parents=True, exist_ok=True)
         save_run(run, cfg, key, world_size=ctx.world_size, sft_val=sft_val, policy=policy.cfg,
@@ -308,7 +310,7 @@ def train_grpo(cfg: GRPOConfig, ctx: DistContext | None = None, progress: bool =
                             views=f"{scalars['charts/avg_views']:.2f}")
             if (it + 1) % cfg.val_every == 0 or it + 1 == total:
                 metrics = closed_loop(loc, tok, val, val_eps, policy, cfg.val_prompt, val_cache, ctx,
-                                      cfg.eval_batch, precision, cfg.pose_prior)
+                                      cfg.eval_batch, precision, cfg.pose_prior, cfg.epipolar)
                 history.append({"step": it + 1, **metrics})
                 scalars |= {"val/miou": metrics["miou"], "val/avg_views": metrics["avg_views"],
                             "val/acc50": metrics["acc50"]}

@@ -44,7 +44,7 @@ from activegeo.eval.metrics import summarize
 from activegeo.models.checkpoint import load_trained_localizer, model_dir
 from activegeo.models.feature_cache import FeatureCache
 from activegeo.models.prompt_encoder import PromptBatch, make_prompt_batch, parse_prompt_spec
-from activegeo.rollout.engine import MAX_OBSERVATIONS, EpisodeRecord, EpisodeSpec, run_episodes
+from activegeo.rollout.engine import MAX_OBSERVATIONS, EpisodeRecord, EpisodeSpec, prior_rows, run_episodes
 from activegeo.rollout.policies import OraclePolicy
 from activegeo.train.batches import random_subsets
 from activegeo.train.common import DistContext, check_run_key, init_distributed, run_key, save_run
@@ -89,6 +89,9 @@ class OracleConfig:
     pose_prior: bool = False
     """Add each prompt's pose prior to the satellite map in every episode (ours; the evaluation
     must use the same: ``activegeo eval --pose-prior``)."""
+    epipolar: bool = False
+    """With the pose prior, also search each later view along the prompt's epipolar band
+    (ours: the prompt's ray seen from that view, ``PosePrior.view_log_prior``)."""
 
 
 # the demo's episode bound keeps the policy stages within the demo's ~8 minutes for them
@@ -115,17 +118,20 @@ class EpisodeSet:
     """The prompt spec of each episode, e.g. ``"B+L"``."""
     sat_px: int
     sat_log_prior: torch.Tensor | None = None
-    """(len(specs), Ns) each prompt's pose prior (``with_pose_prior``), or None."""
+    """(len(specs), Ns) each prompt's pose prior (``with_priors``), or None."""
+    view_log_prior: torch.Tensor | None = None
+    """(len(specs), M, N) each prompt's epipolar bands (``with_priors``), or None."""
 
-    def with_pose_prior(self, ds: GeoDataset, loc) -> EpisodeSet:
-        """The same episodes with each prompt's pose prior over ``loc``'s satellite cells."""
-        from activegeo.eval.run import prompt_pose_prior
+    def with_priors(self, ds: GeoDataset, loc, pose_prior: bool, epipolar: bool = False) -> EpisodeSet:
+        """The same episodes with each prompt's pose prior over ``loc``'s satellite cells (and,
+        with ``epipolar``, its bands over the views' cells), as ``eval.run.prompt_priors``."""
+        from activegeo.eval.run import prompt_priors
 
-        return dataclasses.replace(self, sat_log_prior=prompt_pose_prior(ds, loc, self.episodes, self.prompt))
+        return dataclasses.replace(self, **prompt_priors(ds, loc, self.episodes, self.prompt, pose_prior, epipolar))
 
-    def prior_rows(self, rows) -> torch.Tensor | None:
-        """The prior of episodes ``rows`` (a list or tensor of indices), or None."""
-        return None if self.sat_log_prior is None else self.sat_log_prior[torch.as_tensor(rows)]
+    def prior_rows(self, rows) -> dict[str, torch.Tensor | None]:
+        """The engine's prior arguments for episodes ``rows`` (a list or tensor of indices)."""
+        return prior_rows(rows, self.sat_log_prior, self.view_log_prior)
 
 
 def select_episodes(ds: GeoDataset, max_episodes: int | None, seed: int) -> list[Episode]:
@@ -273,8 +279,7 @@ def run_oracle(cfg: OracleConfig, ctx: DistContext | None = None, progress: bool
     loc, tok, _ = load_trained_localizer(cfg.localizer, device=ctx.device)
     ds = GeoDataset(cfg.data, cfg.split)
     eset = episode_set(ds, tok, select_episodes(ds, cfg.max_episodes, cfg.seed), cfg.prompt, cfg.seed)
-    if cfg.pose_prior:
-        eset = eset.with_pose_prior(ds, loc)
+    eset = eset.with_priors(ds, loc, cfg.pose_prior, cfg.epipolar)
     precision = resolved["precision_resolved"]
     if ctx.is_main:
         out.mkdir(parents=True, exist_ok=True)
@@ -295,7 +300,7 @@ def run_oracle(cfg: OracleConfig, ctx: DistContext | None = None, progress: bool
         lo, hi = c * cfg.chunk, min((c + 1) * cfg.chunk, len(eset.specs))
         records = run_episodes(loc, cache, eset.specs[lo:hi], eset.prompt.take(torch.arange(lo, hi)),
                                oracle, eset.sat_px, cfg.max_obs, batch_size=cfg.chunk, precision=precision,
-                               sat_log_prior=eset.prior_rows(range(lo, hi)))
+                               **eset.prior_rows(range(lo, hi)))
         save_tensors(path, records_to_tensors(records, lo, cfg.max_obs))
     ctx.barrier()
     if ctx.is_main:

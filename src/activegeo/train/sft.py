@@ -104,6 +104,9 @@ class SFTConfig:
     pose_prior: bool = False
     """Add each prompt's pose prior to the satellite map in every episode (ours; the evaluation
     must use the same: ``activegeo eval --pose-prior``)."""
+    epipolar: bool = False
+    """With the pose prior, also search each later view along the prompt's epipolar band
+    (ours: the prompt's ray seen from that view, ``PosePrior.view_log_prior``)."""
     resume: bool = False
 
 
@@ -125,7 +128,7 @@ def preset(name: str) -> SFTConfig:
 # --- shared with GRPO --------------------------------------------------------------------
 def closed_loop(loc, tok, ds: GeoDataset, episodes: list[Episode], policy: ActionPolicy, prompt: str,
                 cache: FeatureCache, ctx: DistContext, batch_size: int = 256, precision: str = "fp32",
-                pose_prior: bool = False) -> dict:
+                pose_prior: bool = False, epipolar: bool = False) -> dict:
     """Greedy ``policy`` through :func:`activegeo.eval.run.evaluate` on ``episodes`` ->
     ``{episodes, miou, acc25, acc50, avg_views}``; under torchrun each rank runs every
     world_size-th episode and the sums are all-reduced."""
@@ -136,7 +139,8 @@ def closed_loop(loc, tok, ds: GeoDataset, episodes: list[Episode], policy: Actio
         was_training = policy.training
         policy.eval()
         metrics, _ = evaluate(loc, tok, ds, LearnedPolicy(policy, greedy=True), prompt, cache, batch_size,
-                              episodes=mine, precision=precision, pose_prior=pose_prior)
+                              episodes=mine, precision=precision, pose_prior=pose_prior,
+                              epipolar=epipolar)
         policy.train(was_training)
         n = metrics["episodes"]
         sums = torch.tensor([metrics[k] * n for k in keys] + [n], dtype=torch.float64)
@@ -246,7 +250,7 @@ def train_sft(cfg: SFTConfig, ctx: DistContext | None = None, progress: bool = T
                 sums += torch.tensor([float(loss.detach()), terms["bce"], terms["ce"]], dtype=torch.float64)
             sums = ctx.all_reduce_mean(sums / steps_per_epoch)
             metrics = closed_loop(loc, tok, val, val_eps, policy, cfg.val_prompt, cache, ctx, cfg.eval_batch,
-                                  precision, cfg.pose_prior)
+                                  precision, cfg.pose_prior, cfg.epipolar)
             history.append({"step": epoch + 1, **metrics})
             logger.log(epoch + 1, {"losses/loss": sums[0], "losses/stop_bce": sums[1], "losses/view_ce": sums[2],
                                    "val/miou": metrics["miou"], "val/avg_views": metrics["avg_views"],
