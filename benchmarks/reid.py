@@ -2,12 +2,17 @@
 
     python benchmarks/reid.py --data data/demo --localizer runs/demo/runs/multiview \
         [--split test] [--pairs 600] [--prompt P+B+L]
+    python benchmarks/reid.py --data data/demo --localizer runs/demo/runs/multiview --pose-prior
     python benchmarks/reid.py --data data/demo --encoder runs/demo/runs/encoder   # the encoder alone
 
 Probe pairs (target, view a, view b) with the target's visibility >= 0.5 in both
 (:mod:`activegeo.eval.reid`).  Rows:
 - ``localizer Attn_mv``: the prompt in view a gives Q_1 = Attn_init(P, F_a); the cell of
   view b that Attn_mv attends to most when it reads view b, against the target's cell;
+- with ``--pose-prior`` (the demo's localizer: pose prior and epipolar band),
+  ``localizer Attn_mv + band``: the same with the prompt's epipolar band in view b added to
+  the re-id match (``PosePrior.view_log_prior``), and ``epipolar band alone``: the band's
+  best cell, the camera geometry without any image;
 - ``localizer sat heat map``: the satellite cell with the highest target-centre logit of
   Q_1 (view a -> satellite), against the cell holding the target's box centre;
 - ``features NN drone->drone`` / ``drone->satellite``: cosine nearest neighbour of view a's
@@ -15,7 +20,8 @@ Probe pairs (target, view a, view b) with the target's visibility >= 0.5 in both
   encoder's embeddings for a ``dual`` localizer, the image encoder's tokens without their
   positional encoding otherwise.
 Top-1 and within-one-cell accuracies against chance, and top-1 by azimuth gap.  The last
-line is the localizer's drone -> drone top-1 (the encoder's with ``--encoder`` alone).
+line is the localizer's drone -> drone top-1 (with the band under ``--pose-prior``; the
+encoder's with ``--encoder`` alone).
 """
 
 from __future__ import annotations
@@ -28,6 +34,7 @@ import torch
 from activegeo.data.dataset import GeoDataset
 from activegeo.data.samples import prompt_item
 from activegeo.eval.reid import nearest_neighbour_cells, probe_pairs, score
+from activegeo.geometry.pose_prior import pose_prior_for
 from activegeo.models.checkpoint import load_trained_localizer
 from activegeo.models.feature_cache import images_to_tensor
 from activegeo.models.prompt_encoder import make_prompt_batch
@@ -55,11 +62,15 @@ def main() -> None:
     ap.add_argument("--prompt", default="P+B+L")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--pose-prior", action="store_true",
+                    help="also the localizer with the prompt's epipolar band (needs camera poses)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
 
     if not (args.localizer or args.encoder):
         raise SystemExit("give --localizer RUN or --encoder RUN")
+    if args.pose_prior and not args.localizer:
+        raise SystemExit("--pose-prior probes a localizer: give --localizer RUN")
     ds = GeoDataset(args.data, args.split)
     pairs = probe_pairs(ds, args.pairs, args.seed)
     if not pairs:
@@ -76,7 +87,8 @@ def main() -> None:
     truth_b = np.array([p.cell_b for p in pairs])
     truth_s = np.array([p.cell_sat for p in pairs])
     gaps = np.array([p.azimuth_gap_deg for p in pairs])
-    preds = {k: [] for k in ("attn", "heat", "nn_dd", "nn_ds")}
+    prior = pose_prior_for(ds, loc.sat_grid) if args.pose_prior else None
+    preds = {k: [] for k in ("attn", "attn_band", "band", "heat", "nn_dd", "nn_ds")}
     for lo in range(0, len(pairs), 64):
         chunk = pairs[lo:lo + 64]
         va = images_to_tensor([ds.load_view(p.scene, p.view_a) for p in chunk], "cpu")
@@ -84,10 +96,18 @@ def main() -> None:
         sat = images_to_tensor([ds.load_satellite(p.scene) for p in chunk], "cpu")
         if loc is not None:
             items = [prompt_item(ds.target(p.scene, p.target), p.view_a, uav_px) for p in chunk]
-            tokens, pad = loc.encode_prompt(make_prompt_batch(items, uav_px, tok, args.prompt))
+            batch = make_prompt_batch(items, uav_px, tok, args.prompt)
+            tokens, pad = loc.encode_prompt(batch)
             q1 = loc.init_query(tokens, pad, loc.encode_views(va))
             _, attn = loc.update_query(q1, pad, loc.encode_views(vb), need_weights=True)
             preds["attn"].append(attn.argmax(1).numpy())
+            if prior is not None:
+                first = torch.tensor([p.view_a for p in chunk])
+                later = torch.tensor([p.view_b for p in chunk]) - 1
+                bands = prior.view_log_prior(first, batch.location(), loc.view_grid)[torch.arange(len(chunk)), later]
+                _, attn = loc.update_query(q1, pad, loc.encode_views(vb), need_weights=True, view_log_prior=bands)
+                preds["attn_band"].append(attn.argmax(1).numpy())
+                preds["band"].append(bands.argmax(1).numpy())
             preds["heat"].append(loc.decode(q1, pad, loc.encode_satellite(sat))["sat_attn"].argmax(1).numpy())
         cells_a = torch.tensor([p.cell_a for p in chunk])
         preds["nn_dd"].append(nearest_neighbour_cells(nn_fn, va, cells_a, vb))
@@ -101,6 +121,8 @@ def main() -> None:
     print(f"{'probe':<28}{'top-1':>8}{'within 1':>10}{'chance':>9}{'chance w1':>11}"
           f"{'0-60°':>8}{'60-120°':>9}{'120-180°':>10}")
     rows = [("localizer Attn_mv (d->d)", "attn", truth_b, side_v),
+            ("localizer Attn_mv + band", "attn_band", truth_b, side_v),
+            ("epipolar band alone", "band", truth_b, side_v),
             ("localizer sat heat map", "heat", truth_s, side_s),
             ("features NN drone->drone", "nn_dd", truth_b, side_v),
             ("features NN drone->sat", "nn_ds", truth_s, side_s)]
@@ -114,8 +136,9 @@ def main() -> None:
     same = float(np.mean(np.array([p.cell_a for p in pairs]) == truth_b))
     print(f"reference: 'the same cell as in view a' scores {same:.3f}")
     if loc is not None:
-        print(f"localizer re-identification top-1 (drone -> drone): "
-              f"{score(preds['attn'], truth_b, side_v)['top1']:.3f}")
+        key, how = ("attn_band", " with the epipolar band") if prior is not None else ("attn", "")
+        print(f"localizer re-identification top-1 (drone -> drone){how}: "
+              f"{score(preds[key], truth_b, side_v)['top1']:.3f}")
     else:
         print(f"encoder re-identification top-1 (drone -> drone): {score(preds['nn_dd'], truth_b, side_v)['top1']:.3f}")
 

@@ -147,3 +147,55 @@ def test_two_process_gloo_run(tiny_dataset, tmp_path, master_port):
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert latest_checkpoint(out)[1] == {"step": 4, "dir": "ckpt-0000004", "done": True}
     assert json.loads((out / "run.json").read_text())["world_size"] == 2
+
+
+def test_multiview_with_the_pose_prior_and_band_feeds_them_to_every_step(tiny_dataset, base_run, tmp_path,
+                                                                        monkeypatch):
+    seen = []
+    real = trainer._trajectory_priors
+
+    def spy(prior, trajs, prompt, loc, epipolar, device):
+        out = real(prior, trajs, prompt, loc, epipolar, device)
+        seen.append((trajs, out))
+        return out
+
+    monkeypatch.setattr(trainer, "_trajectory_priors", spy)
+    mv = tmp_path / "mv-pp"
+    train_localizer(_cfg(tiny_dataset, mv, "multiview", init=str(base_run), steps=3, pose_prior=True,
+                         epipolar=True), progress=False)
+    assert len(seen) == 3 and all(torch.isfinite(torch.tensor(_losses(mv))))
+    trajs, priors = seen[0]
+    loc, _, _ = load_localizer(latest_checkpoint(mv)[0])
+    ns, n = loc.sat_grid[0] * loc.sat_grid[1], loc.view_grid[0] * loc.view_grid[1]
+    T = max(len(t.views) for t in trajs)
+    assert priors["sat_log_prior"].shape == (len(trajs), ns)
+    assert priors["view_log_prior"].shape == (len(trajs), T, n)
+    short = [i for i, t in enumerate(trajs) if len(t.views) < T]
+    for i in short:  # padded steps add nothing
+        assert torch.equal(priors["view_log_prior"][i, len(trajs[i].views):], torch.zeros(T - len(trajs[i].views), n))
+    cfg = json.loads((mv / "train_config.json").read_text())
+    assert cfg["pose_prior"] and cfg["epipolar"]
+    with pytest.raises(UserError, match="needs the pose prior"):
+        train_localizer(_cfg(tiny_dataset, tmp_path / "y", "multiview", init=str(base_run), epipolar=True),
+                        progress=False)
+    with pytest.raises(UserError, match="stage multiview only"):
+        train_localizer(_cfg(tiny_dataset, tmp_path / "z", pose_prior=True), progress=False)
+
+
+def test_a_zero_prior_in_the_multiview_forward_changes_no_output(tiny_dataset, base_run):
+    from models.helpers import random_prompt
+
+    loc, _, _ = load_localizer(latest_checkpoint(base_run)[0])
+    loc.eval()
+    g = torch.Generator().manual_seed(0)
+    px, spx = loc.config["uav_px"], loc.config["sat_px"]
+    sat = loc.encode_satellite(torch.rand(2, 3, spx, spx, generator=g))
+    views = loc.encode_views(torch.rand(6, 3, px, px, generator=g)).view(2, 3, -1, loc.d)
+    prompt = random_prompt(2, vocab=loc.config["vocab_size"])
+    mask = torch.ones(2, 3, dtype=torch.bool)
+    with torch.no_grad():
+        plain = loc(sat, views, mask, prompt)
+        zeros = loc(sat, views, mask, prompt, sat_log_prior=torch.zeros(2, sat.shape[1]),
+                    view_log_prior=torch.zeros(2, 3, views.shape[2]))
+    for a, b in zip(plain, zeros, strict=True):
+        torch.testing.assert_close(a["pred_boxes"], b["pred_boxes"], atol=1e-5, rtol=1e-5)

@@ -269,7 +269,8 @@ class Localizer(nn.Module):
         return row * gw + col
 
     def forward(self, sat_tokens, view_tokens, view_mask, prompt: PromptBatch,
-                first_and_last_only: bool = False, view_attn: bool = False) -> list[dict]:
+                first_and_last_only: bool = False, view_attn: bool = False,
+                sat_log_prior=None, view_log_prior=None) -> list[dict]:
         """Satellite tokens (B, Ns, d), view tokens (B, T, N, d), view_mask (B, T) True = real
         (step 0 must be real, real steps a prefix), prompt -> list over t of ``decode``
         outputs, each also holding ``query`` Q_t (B, P, d) and ``prompt_pad`` (B, P).  A
@@ -281,23 +282,31 @@ class Localizer(nn.Module):
 
         ``view_attn``: the last output also holds ``view_attn`` (B, T, N), Attn_mv's attention
         over each later view's cells (:meth:`update_query`; step 0 is zeros).  With re-id the
-        first output also holds ``grounding`` (B, N), the grounding head's logits."""
+        first output also holds ``grounding`` (B, N), the grounding head's logits.
+
+        ``sat_log_prior`` (B, Ns) joins every decode, ``view_log_prior`` (B, T, N) step t's
+        update (``decode``, ``update_query``): the pose prior and epipolar bands."""
         tokens, pad = self.encode_prompt(prompt)
         q, grounding = self.init_query(tokens, pad, view_tokens[:, 0], need_grounding=True)
-        outs = [{**self.decode(q, pad, sat_tokens), "query": q, "prompt_pad": pad}]
+
+        def decode(q):
+            return {**self.decode(q, pad, sat_tokens, sat_log_prior=sat_log_prior), "query": q, "prompt_pad": pad}
+
+        outs = [decode(q)]
         if grounding is not None:
             outs[0]["grounding"] = grounding
         attn = [torch.zeros(view_tokens.shape[:3:2], device=q.device)] if view_attn else None
         for t in range(1, view_tokens.shape[1]):
-            q_new = self.update_query(q, pad, view_tokens[:, t], need_weights=view_attn)
+            band = None if view_log_prior is None else view_log_prior[:, t]
+            q_new = self.update_query(q, pad, view_tokens[:, t], need_weights=view_attn, view_log_prior=band)
             if view_attn:
                 q_new, a = q_new
                 attn.append(a.float())
             q = torch.where(view_mask[:, t, None, None], q_new, q)
             if not first_and_last_only:
-                outs.append({**self.decode(q, pad, sat_tokens), "query": q, "prompt_pad": pad})
+                outs.append(decode(q))
         if first_and_last_only:
-            outs.append({**self.decode(q, pad, sat_tokens), "query": q, "prompt_pad": pad})
+            outs.append(decode(q))
         if view_attn:
             outs[-1]["view_attn"] = torch.stack(attn, dim=1)
         return outs

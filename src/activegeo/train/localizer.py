@@ -22,6 +22,7 @@ import torch
 
 from activegeo.data.dataset import GeoDataset
 from activegeo.data.samples import TargetViewDataset, prompt_item, satellite_target
+from activegeo.geometry.pose_prior import pose_prior_for
 from activegeo.models.augment import augment_batch
 from activegeo.models.baselines import kmeans_anchors, needs_anchors
 from activegeo.models.checkpoint import (
@@ -110,6 +111,12 @@ class LocalizerTrainConfig:
     mv_gate: bool = False
     """Stage multiview: gate each later view's update, closed at the start (ours; see
     ``Localizer.enable_mv_gate``): before training, more views answer exactly as one."""
+    pose_prior: bool = False
+    """Stage multiview: every decode adds the prompt's pose prior, as the demo's evaluation does
+    (ours, ``geometry.pose_prior``; needs camera poses in the manifest)."""
+    epipolar: bool = False
+    """Stage multiview, with the pose prior: Attn_mv's re-id match in every later view adds the
+    prompt's epipolar band there, as ``eval --epipolar`` does (ours)."""
     max_scenes: int | None = None
     """Stage multiview: train on at most this many training scenes (bounds the feature cache)."""
     aux_ground: float = 1.0
@@ -286,7 +293,26 @@ def _single_step(cfg, loc, samples, tok, step, ctx, g_aug, precision, sat_cache=
     return terms
 
 
-def _multiview_step(cfg, loc, samples, tok, cache, step, ctx, precision):
+def _trajectory_priors(prior, trajs, prompt, loc, epipolar: bool, device) -> dict:
+    """``Localizer.forward``'s prior arguments for a stage-multiview batch: the prompts' pose
+    prior (B, Ns) and, with ``epipolar``, each trajectory's bands in its views (B, T, N),
+    zeros on padded steps; {} without a prior."""
+    if prior is None:
+        return {}
+    first = torch.tensor([t.views[0] for t in trajs])
+    where = prompt.location().cpu()
+    out = {"sat_log_prior": prior.log_prior(first, where).to(device)}
+    if epipolar:
+        bands = prior.view_log_prior(first, where, loc.view_grid)  # (B, M, N)
+        T = max(len(t.views) for t in trajs)
+        steps = torch.zeros(len(trajs), T, bands.shape[2])
+        for i, t in enumerate(trajs):
+            steps[i, : len(t.views)] = bands[i, torch.tensor(t.views) - 1]
+        out["view_log_prior"] = steps.to(device)
+    return out
+
+
+def _multiview_step(cfg, loc, samples, tok, cache, step, ctx, precision, prior=None):
     trajs, g = sample_trajectories(samples, cfg.batch_size, cfg.min_obs, cfg.max_obs, cfg.seed,
                                    step, ctx.rank)
     ds, dev = samples.ds, ctx.device
@@ -313,7 +339,8 @@ def _multiview_step(cfg, loc, samples, tok, cache, step, ctx, precision):
     sat = torch.stack([f.sat for f in feats]).to(dev)
     with autocast(precision, dev):
         outs = to_fp32(loc(sat, views, mask, prompt, first_and_last_only=not cfg.every_step,
-                             view_attn=cfg.aux_reid > 0))
+                             view_attn=cfg.aux_reid > 0,
+                             **_trajectory_priors(prior, trajs, prompt, loc, cfg.epipolar, dev)))
     if not cfg.every_step:  # outs = [step 1, each sample's last step]
         mask = torch.ones(len(trajs), 2, dtype=torch.bool, device=dev)
     w_s, w_m, w_r = cfg.pi_weights
@@ -331,6 +358,10 @@ def train_localizer(cfg: LocalizerTrainConfig, ctx: DistContext | None = None, p
     """Train (or resume) one localizer run; returns the run folder. Rank 0 saves."""
     if cfg.stage not in ("single", "multiview"):
         raise UserError(f"--stage must be single or multiview (got {cfg.stage!r})")
+    if (cfg.pose_prior or cfg.epipolar) and cfg.stage != "multiview":
+        raise UserError("--pose-prior and --epipolar train in stage multiview only")
+    if cfg.epipolar and not cfg.pose_prior:
+        raise UserError("the epipolar band needs the pose prior (--pose-prior)")
     ctx = ctx or init_distributed()
     run = Path(cfg.out)
     key = run_key(cfg)
@@ -358,7 +389,7 @@ def train_localizer(cfg: LocalizerTrainConfig, ctx: DistContext | None = None, p
         run.mkdir(parents=True, exist_ok=True)
         save_run(run, cfg, key, world_size=ctx.world_size, model_resolved=loc.config,
                  precision_resolved=precision)
-    cache = sat_cache = None
+    cache = sat_cache = prior = None
     if cfg.stage == "single" and isinstance(loc.sat_encoder, DualEncoder):
         sat_cache = SatelliteEmbeddingCache(loc.sat_encoder)
     if cfg.stage == "multiview":
@@ -366,6 +397,11 @@ def train_localizer(cfg: LocalizerTrainConfig, ctx: DistContext | None = None, p
         keep = set(scenes)
         samples.samples = [s for s in samples.samples if s[0] in keep]
         cache = FeatureCache(loc, train, ctx.device, precision=precision)
+        if cfg.pose_prior:
+            try:
+                prior = pose_prior_for(train, loc.sat_grid)
+            except ValueError as exc:
+                raise UserError(str(exc)) from None
     g_aug = torch.Generator().manual_seed(cfg.seed * 1000 + ctx.rank)
     t0 = time.time()
     with training_loop(run, ctx, start, cfg.steps, f"train localizer ({cfg.stage})", progress) as (bar, logger):
@@ -374,7 +410,7 @@ def train_localizer(cfg: LocalizerTrainConfig, ctx: DistContext | None = None, p
             if cfg.stage == "single":
                 terms = _single_step(cfg, loc, samples, tok, step, ctx, g_aug, precision, sat_cache)
             else:
-                terms = _multiview_step(cfg, loc, samples, tok, cache, step, ctx, precision)
+                terms = _multiview_step(cfg, loc, samples, tok, cache, step, ctx, precision, prior)
             grad_norm = optimizer_step(terms["loss"], params, opt, sched, cfg.grad_clip, ctx, step, run)
             if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps:
                 log_step(logger, bar, ctx, sched, terms, grad_norm, step, start, t0, _gate_charts(loc))
