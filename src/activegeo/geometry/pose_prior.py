@@ -90,7 +90,6 @@ class PosePrior:
             out[i] = torch.log_softmax(torch.from_numpy(-dist2 / (2 * self.sigma_m**2)), 0).float()
         return out
 
-
     def view_log_prior(self, first_view: torch.Tensor, xy: torch.Tensor, cell_grid: tuple[int, int]) -> torch.Tensor:
         """The epipolar bands: (R,) viewpoint ids of the prompted views, (R, 2) their normalized
         prompt points (NaN = unknown) -> (R, M, gh * gw) float32 log-weights over the cells of

@@ -44,7 +44,13 @@ from activegeo.eval.metrics import summarize
 from activegeo.models.checkpoint import load_trained_localizer, model_dir
 from activegeo.models.feature_cache import FeatureCache
 from activegeo.models.prompt_encoder import PromptBatch, make_prompt_batch, parse_prompt_spec
-from activegeo.rollout.engine import MAX_OBSERVATIONS, EpisodeRecord, EpisodeSpec, prior_rows, run_episodes
+from activegeo.rollout.engine import (
+    MAX_OBSERVATIONS,
+    EpisodeRecord,
+    EpisodeSpec,
+    prior_rows,
+    run_episodes,
+)
 from activegeo.rollout.policies import OraclePolicy
 from activegeo.train.batches import random_subsets
 from activegeo.train.common import DistContext, check_run_key, init_distributed, run_key, save_run
