@@ -37,6 +37,19 @@ def test_demo_writes_every_stage_metrics_and_report(demo_dir):
     assert (demo_dir / "table.md").read_text().strip() == format_table(summary["rows"])
 
 
+def test_the_demo_trains_stage_1_and_the_policies_and_evaluates_with_the_pose_prior_and_band(demo_dir):
+    def cfg(path):
+        return json.loads((demo_dir / path).read_text())
+
+    base = cfg("runs/base/train_config.json")
+    assert not base["pose_prior"] and not base["epipolar"]  # stage 0 is the paper's single view
+    for run in ("multiview", "oracle", "sft", "grpo-lam0.01"):
+        c = cfg(f"runs/{run}/train_config.json")
+        assert c["pose_prior"] and c["epipolar"], run
+    c = cfg("eval/test-PBL-fixed2/eval_config.json")
+    assert c["pose_prior"] and c["epipolar"]
+
+
 def test_demo_rerun_skips_every_stage(demo_dir, capsys):
     assert main(["demo", "--preset", "tiny", "--out", str(demo_dir), "--no-progress"]) == 0
     out = capsys.readouterr().out

@@ -95,7 +95,8 @@ class Workspace:
         and the evaluations add each prompt's pose prior to the satellite map (ours,
         :mod:`activegeo.geometry.pose_prior`); False = the paper's localizer alone.
         ``epipolar`` (with the pose prior): every later view's re-id match adds the prompt's
-        epipolar band there (ours, ``PosePrior.view_log_prior``)."""
+        epipolar band there (ours, ``PosePrior.view_log_prior``).  Stage multiview trains
+        with both, as its evaluations use them."""
         self.out, self.preset, self.seed, self.workers = Path(out), preset, seed, workers
         self.reid, self.pose_prior, self.epipolar = reid, pose_prior, pose_prior and epipolar
         self._data = Path(data) if data is not None else self.out / "data"
@@ -177,6 +178,8 @@ class Workspace:
         base = preset(self.preset, preset_key or stage)
         if self.reid and (preset_key or stage) != "baseline":
             base = merge_reid(base, stage)
+        if stage == "multiview":  # stage 1 trains with what its evaluations add
+            overrides = {"pose_prior": self.pose_prior, "epipolar": self.epipolar, **overrides}
         model = merge_settings(base.model, overrides.pop("model", {}))
         if model.get("image_backbone") == "dual" and not model.get("reid_encoder"):
             model["reid_encoder"] = str(self.encoder())
