@@ -35,17 +35,40 @@ def check_name(name: str) -> str | None:
     return None
 
 
+class RootGuard:
+    """Checks relative paths (of a manifest) against one root: whether each stays inside it
+    once symlinks are followed.  Each folder is resolved once: a manifest lists ~10^5 images
+    in a few thousand folders, and resolving every path (a ``realpath`` walk each) took 6.6 s
+    of every command's start on the demo's 143k."""
+
+    def __init__(self, root: Path):
+        # strings and os.path, not Path objects: this runs once per image of a manifest
+        self.root = str(root)
+        self.real_root = os.path.realpath(root)
+        self._inside = self.real_root.rstrip(os.sep) + os.sep
+        self._real_dirs: dict[str, str] = {}
+
+    def problem(self, rel: str) -> str | None:
+        """Why ``rel`` may leave the root, or None if it stays inside."""
+        if not rel or os.path.isabs(rel) or rel.startswith(("/", "\\")):
+            return f"absolute path '{rel}'"
+        if ".." in re.split(r"[\\/]", rel):
+            return f"path '{rel}' contains '..'"
+        path = os.path.join(self.root, rel)
+        parent, name = os.path.split(path)
+        folder = self._real_dirs.get(parent)
+        if folder is None:
+            folder = self._real_dirs[parent] = os.path.realpath(parent)
+        # what realpath(path) gives: the folder's real path, then the name unless it is a link
+        real = os.path.realpath(path) if os.path.islink(path) else os.path.join(folder, name)
+        if real != self.real_root and not real.startswith(self._inside):
+            return f"path '{rel}' leaves the dataset root"
+        return None
+
+
 def check_relative_path(root: Path, rel: str) -> str | None:
     """Why ``rel`` (a manifest path) may leave ``root``, or None if it stays inside."""
-    if not rel or os.path.isabs(rel) or rel.startswith(("/", "\\")):
-        return f"absolute path '{rel}'"
-    if ".." in re.split(r"[\\/]", rel):
-        return f"path '{rel}' contains '..'"
-    try:
-        (root / rel).resolve().relative_to(root.resolve())
-    except ValueError:
-        return f"path '{rel}' leaves the dataset root"
-    return None
+    return RootGuard(root).problem(rel)
 
 
 def find_image(folder: Path, stem: str) -> Path | None:

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from activegeo.data.layout import FORMAT, FORMAT_VERSION, MANIFEST, check_name, check_relative_path
+from activegeo.data.layout import FORMAT, FORMAT_VERSION, MANIFEST, RootGuard, check_name
 from activegeo.geometry.boxes import cxcywh_to_xyxy, is_inside
 from activegeo.geometry.viewpoints import ViewpointGrid
 from activegeo.utils.errors import UserError
@@ -173,8 +173,9 @@ def read_manifest(root: Path) -> dict | None:
     checksums = m.get("checksums", {})
     if not isinstance(checksums, dict) or not all(isinstance(v, str) for v in checksums.values()):
         raise UserError("'checksums' must map paths to sha256 strings", path)
+    guard = RootGuard(root)
     for rel in checksums:
-        if problem := check_relative_path(root, rel):
+        if problem := guard.problem(rel):
             raise UserError(f"checksums: {problem}", path)
     return m
 
