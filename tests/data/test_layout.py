@@ -2,7 +2,7 @@
 
 from pathlib import Path
 
-from activegeo.data.layout import RootGuard, check_relative_path
+from activegeo.data.layout import RootGuard
 
 
 def _leaves_by_resolve(root: Path, rel: str) -> bool:
@@ -30,8 +30,8 @@ def test_paths_inside_outside_and_through_links(tmp_path):
 
 
 def test_lexical_refusals():
-    root = Path("/nonexistent/root")
-    assert check_relative_path(root, "/etc/passwd") == "absolute path '/etc/passwd'"
-    assert check_relative_path(root, "") == "absolute path ''"
-    assert check_relative_path(root, "test/../../x.png") == "path 'test/../../x.png' contains '..'"
-    assert check_relative_path(root, "test\\..\\x.png") == "path 'test\\..\\x.png' contains '..'"
+    guard = RootGuard(Path("/nonexistent/root"))
+    assert guard.problem("/etc/passwd") == "absolute path '/etc/passwd'"
+    assert guard.problem("") == "absolute path ''"
+    assert guard.problem("test/../../x.png") == "path 'test/../../x.png' contains '..'"
+    assert guard.problem("test\\..\\x.png") == "path 'test\\..\\x.png' contains '..'"

@@ -42,7 +42,7 @@ from activegeo.data.layout import (
     DEFAULT_NUM_VIEWS,
     FORMAT,
     FORMAT_VERSION,
-    check_relative_path,
+    RootGuard,
     decode_image,
 )
 from activegeo.utils.errors import UserError
@@ -96,6 +96,7 @@ def parse_entries(raw, path: Path) -> list[Entry]:
     if not isinstance(raw, list | tuple):
         raise UserError(f"expected a list of 8-tuples, got {type(raw).__name__}", path)
     entries = []
+    guards = {folder: RootGuard(path.parent / folder) for folder in ("query", "satellite")}
     for i, row in enumerate(raw):
         if not isinstance(row, list | tuple) or len(row) != 8:
             raise UserError(f"entry {i} is not an 8-tuple (_, query, satellite, _, click_xy, bbox, _, class)", path)
@@ -104,7 +105,7 @@ def parse_entries(raw, path: Path) -> list[Entry]:
         if not (isinstance(query, str) and isinstance(sat, str) and isinstance(cls, str)):
             raise UserError(f"entry {i}: query, satellite and class names must be strings", path)
         for folder, name in (("query", query), ("satellite", sat)):
-            if problem := check_relative_path(path.parent / folder, name):
+            if problem := guards[folder].problem(name):
                 raise UserError(f"entry {i}: {folder} image {problem}", path)
         if click is None or bbox is None:
             raise UserError(f"entry {i}: click_xy must be 2 and bbox 4 finite numbers", path)

@@ -66,11 +66,6 @@ class RootGuard:
         return None
 
 
-def check_relative_path(root: Path, rel: str) -> str | None:
-    """Why ``rel`` (a manifest path) may leave ``root``, or None if it stays inside."""
-    return RootGuard(root).problem(rel)
-
-
 def find_image(folder: Path, stem: str) -> Path | None:
     """``folder/stem`` with one of the accepted extensions, or None."""
     for ext in IMAGE_EXTENSIONS:
