@@ -1,8 +1,8 @@
 """Training throughput: FLOPs, seconds and matmul-peak utilization of every stage, fp32 vs bf16.
 
-    python benchmarks/train_throughput.py --data data/demo [--steps 10] [--threads 2]
+    python benchmarks/train_throughput.py --data data/demo [--steps 10] [--threads 2] [--batch-size 32]
 
-At the demo's sizes (fresh seeded weights: speed does not depend on what was learned),
+At the demo's sizes (``--batch-size`` and ``--model KEY=VALUE`` try others) (fresh seeded weights: speed does not depend on what was learned),
 for the base (stage-0) training step (cold, and with the frozen encoder's satellite
 embeddings already cached as late in training), the multi-view (stage-1) step, an SFT step, a GRPO
 rollout batch (one engine batch of G = 32 sampled trajectories for 8 initial episodes) and
@@ -82,11 +82,13 @@ def flops_of(fn) -> int:
 class Stages:
     """The five measured stages on one dataset, each as ``fn(precision) -> step(i)``."""
 
-    def __init__(self, data: str, encoder: str | None, model: dict | None = None):
+    def __init__(self, data: str, encoder: str | None, model: dict | None = None, batch_size: int | None = None):
         self.ctx = DistContext()
         self.train = GeoDataset(data, "train")
         self.samples = TargetViewDataset(self.train)
         self.cfg = dataclasses.replace(merge_reid(preset("demo", "single"), "single"), data=data, out="unused")
+        if batch_size:
+            self.cfg = dataclasses.replace(self.cfg, batch_size=batch_size)
         tok = WordTokenizer.build(t.text for t in self.train.targets if t.text)
         settings = {**self.cfg.model, **trainer._image_sizes(self.train), "vocab_size": tok.vocab_size}
         if encoder:  # its shape; without one the encoder keeps its random weights of the default shape
@@ -97,6 +99,8 @@ class Stages:
         self.tok = tok
         self.mv_cfg = dataclasses.replace(merge_reid(preset("demo", "multiview"), "multiview"), data=data,
                                           out="unused")
+        if batch_size:
+            self.mv_cfg = dataclasses.replace(self.mv_cfg, batch_size=batch_size)
         self.scenes = self.train.scenes[:40]
         self.cache = FeatureCache(self.loc, self.train, "cpu")
         self.cache.get_many(self.scenes)
@@ -193,6 +197,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", required=True, help="a demo dataset (activegeo data build --preset demo)")
     ap.add_argument("--encoder", help="a trained encoder run (default: a random one of the same shape)")
+    ap.add_argument("--batch-size", type=int, help="the base and multi-view steps' batch (default: the demo's, 32)")
     ap.add_argument("--model", action="append", default=[], metavar="KEY=VALUE",
                     help="a localizer setting other than the demo's (models.localizer.DEFAULTS), e.g. d=128")
     ap.add_argument("--stages", default="all",
@@ -206,9 +211,10 @@ def main() -> None:
     peaks = {"fp32": matmul_peak(torch.float32), "bf16": matmul_peak(torch.bfloat16)}
     print(f"matmul peak, {args.threads} threads: fp32 {peaks['fp32'] / 1e9:.0f} GFLOP/s, "
           f"bf16 {peaks['bf16'] / 1e9:.0f} GFLOP/s ({peaks['bf16'] / peaks['fp32']:.1f}x)")
-    stages = Stages(args.data, args.encoder, key_value_pairs(args.model))
-    names = {"base": "base step (stage 0, batch 32)",
-             "base_cached": "  the same, satellite embeddings cached", "multiview": "multi-view step (stage 1, batch 32)",
+    stages = Stages(args.data, args.encoder, key_value_pairs(args.model), args.batch_size)
+    b = stages.cfg.batch_size
+    names = {"base": f"base step (stage 0, batch {b})",
+             "base_cached": "  the same, satellite embeddings cached", "multiview": f"multi-view step (stage 1, batch {b})",
              "sft": "SFT step (batch 256)", "grpo_rollout": "GRPO rollout batch (8 x 32)",
              "evaluation": "batched evaluation (256 eps, 2 views)"}
     if args.stages != "all":
