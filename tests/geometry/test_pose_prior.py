@@ -1,13 +1,16 @@
 """The pose prior: a drone pixel's ground track and the satellite tube around it."""
 
 import math
+import re
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import torch
 
-from activegeo.geometry.pose_prior import PosePrior, satellite_extent_m
+from activegeo.geometry.pose_prior import PosePrior, pose_prior_for, satellite_extent_m
 from activegeo.geometry.viewpoints import ViewpointGrid
+from activegeo.utils.errors import UserError
 
 PRIOR = PosePrior(ViewpointGrid(), extent_m=120.0, sat_grid=(16, 16))
 
@@ -87,3 +90,9 @@ def test_a_band_row_without_a_prompt_point_adds_nothing():
     bands = PRIOR.view_log_prior(torch.tensor([1, 3]), torch.tensor([[math.nan, math.nan], [0.5, 0.5]]), (4, 4))
     assert torch.equal(bands[0], torch.zeros(PRIOR.grid.num_views, 16))
     assert (bands[1] < 0).any()
+
+
+def test_a_manifest_without_camera_poses_gets_one_line_naming_it(tmp_path):
+    ds = SimpleNamespace(root=tmp_path, split="test", manifest={"splits": {}})
+    with pytest.raises(UserError, match="^" + re.escape(f"{tmp_path}: the manifest records no viewpoint grid")):
+        pose_prior_for(ds, (16, 16))

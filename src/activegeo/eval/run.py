@@ -157,10 +157,7 @@ def prompt_priors(ds: GeoDataset, loc, episodes: Sequence[Episode], prompt: Prom
         if epipolar:
             raise UserError("the epipolar band needs the pose prior (--pose-prior)")
         return {"sat_log_prior": None, "view_log_prior": None}
-    try:
-        prior = pose_prior_for(ds, loc.sat_grid)
-    except ValueError as exc:
-        raise UserError(str(exc)) from None
+    prior = pose_prior_for(ds, loc.sat_grid)
     views, where = torch.tensor([e.initial_view for e in episodes]), prompt.location()
     bands = prior.view_log_prior(views, where, loc.view_grid) if epipolar else None
     return {"sat_log_prior": prior.log_prior(views, where), "view_log_prior": bands}

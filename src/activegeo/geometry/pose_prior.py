@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from activegeo.geometry.viewpoints import ViewpointGrid
+from activegeo.utils.errors import UserError
 
 
 @dataclass(frozen=True)
@@ -47,29 +48,37 @@ class PosePrior:
     """Epipolar band width in image widths: the later view's target point is off the first
     view's ray by up to half the object (2.5-7.5 m, 0.02-0.07 widths at 110 m)."""
 
+    def _rays(self, view_ids: np.ndarray, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(R,) 1-based viewpoint ids, (R, 2) normalized drone points (x right, y down) -> the
+        cameras' positions (R, 3) and the rays' world directions (R, 3) through those points."""
+        poses = [self.grid.pose(int(v)) for v in view_ids]
+        f = np.array([0.5 / math.tan(math.radians(q.fov_deg) / 2) for q in poses])  # focal, image widths
+        local = np.stack([(xy[:, 0] - 0.5) / f, (xy[:, 1] - 0.5) / f, np.ones(len(poses))], 1)
+        rot = np.stack([q.rotation for q in poses]).reshape(-1, 3, 3)
+        return np.stack([q.position for q in poses]).reshape(-1, 3), (rot.transpose(0, 2, 1) @ local[..., None])[..., 0]
+
+    def _stretch(self, origin: np.ndarray, ray: np.ndarray) -> np.ndarray:
+        """Cameras (R, 3) and downward rays (R, 3) -> the rays' points (R, 2, 3) at heights 0 and
+        ``max_height_m``: where the target's visible pixel can be."""
+        heights = np.array([0.0, self.max_height_m])
+        return origin[:, None] + ((heights - origin[:, 2:3]) / ray[:, 2:3])[..., None] * ray[:, None]
+
     def ground_track(self, view_id: int, xy: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
         """Viewpoint id, normalized drone-image point (x right, y down, 0..1) -> the track's
         two ends (far, near), world xy (2,) each: the ray's ground point extended ``beyond_m``
         away from the camera, and its point at ``max_height_m``."""
-        pose = self.grid.pose(view_id)
-        f = 0.5 / math.tan(math.radians(pose.fov_deg) / 2)  # focal length in image widths
-        ray = pose.rotation.T @ np.array([(xy[0] - 0.5) / f, (xy[1] - 0.5) / f, 1.0])
-        if ray[2] >= -1e-9:
+        origin, ray = self._rays(np.array([view_id]), np.array([xy], dtype=float))
+        if ray[0, 2] >= -1e-9:
             raise ValueError(f"view {view_id}: the pixel at {tuple(xy)} looks at or above the horizon")
-
-        def at_height(h: float) -> np.ndarray:
-            return pose.position[:2] + (h - pose.position[2]) / ray[2] * ray[:2]
-
-        ground, top = at_height(0.0), at_height(self.max_height_m)
+        ground, top = self._stretch(origin, ray)[0, :, :2]
         away = (ground - top) / max(float(np.linalg.norm(ground - top)), 1e-9)
         return ground + self.beyond_m * away, top
 
     def cell_centres(self) -> np.ndarray:
         """(Ns, 2) world xy of the satellite cells' centres, row-major (row 0 = north)."""
-        gh, gw = self.sat_grid
-        ys, xs = np.meshgrid((np.arange(gh) + 0.5) / gh, (np.arange(gw) + 0.5) / gw, indexing="ij")
-        return np.stack([xs.ravel() * self.extent_m - self.extent_m / 2,
-                         self.extent_m / 2 - ys.ravel() * self.extent_m], axis=1)
+        unit = unit_cell_centres(self.sat_grid)
+        return np.stack([unit[:, 0] * self.extent_m - self.extent_m / 2,
+                         self.extent_m / 2 - unit[:, 1] * self.extent_m], axis=1)
 
     def log_prior(self, view_ids: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
         """(R,) viewpoint ids, (R, 2) normalized drone points (NaN = unknown) -> (R, Ns) float32
@@ -84,45 +93,50 @@ class PosePrior:
                 a, b = self.ground_track(int(v), (p[0], p[1]))
             except ValueError:  # the sky: no ground point
                 continue
-            ab = b - a
-            t = np.clip((centres - a) @ ab / max(float(ab @ ab), 1e-9), 0.0, 1.0)
-            dist2 = ((centres - (a + t[:, None] * ab)) ** 2).sum(1)
+            dist2 = dist2_to_segments(centres, a, b - a)
             out[i] = torch.log_softmax(torch.from_numpy(-dist2 / (2 * self.sigma_m**2)), 0).float()
         return out
 
-    def view_log_prior(self, first_view: torch.Tensor, xy: torch.Tensor, cell_grid: tuple[int, int]) -> torch.Tensor:
+    def view_log_prior(self, first_view: torch.Tensor, xy: torch.Tensor, cell_grid: tuple[int, int],
+                       chunk: int = 1024) -> torch.Tensor:
         """The epipolar bands: (R,) viewpoint ids of the prompted views, (R, 2) their normalized
         prompt points (NaN = unknown) -> (R, M, gh * gw) float32 log-weights over the cells of
         every view 1..M of the grid (row-major, ``cell_grid`` = (gh, gw)): minus the squared
         distance of each cell centre to the ray stretch projected into that view (a segment),
         over ``2 band_sigma**2`` (0 on the band).  A row with an unknown point or a ray at or
-        above the horizon, and a view with the stretch partly behind it, are all zeros (add nothing)."""
-        gh, gw = cell_grid
-        ys, xs = np.meshgrid((np.arange(gh) + 0.5) / gh, (np.arange(gw) + 0.5) / gw, indexing="ij")
-        centres = np.stack([xs.ravel(), ys.ravel()], 1)  # (N, 2) normalized x right, y down
+        above the horizon, and a view with the stretch partly behind it, are all zeros (add nothing).
+        Rows go ``chunk`` at a time: the float64 work per row is ~M * N * 40 bytes."""
+        centres = unit_cell_centres(cell_grid)
         poses = self.grid.poses()
-        rot = np.stack([q.rotation for q in poses])  # (M, 3, 3)
-        pos = np.stack([q.position for q in poses])  # (M, 3)
-        focal = np.array([0.5 / math.tan(math.radians(q.fov_deg) / 2) for q in poses])  # image widths
-        views = first_view.numpy().astype(int) - 1
-        p = xy.double().numpy()
-        rays = np.einsum("rji,rj->ri", rot[views], np.stack([(p[:, 0] - 0.5) / focal[views],
-                                                             (p[:, 1] - 0.5) / focal[views],
-                                                             np.ones(len(views))], 1))  # (R, 3)
-        ok = np.isfinite(rays).all(1) & (np.nan_to_num(rays[:, 2]) < -1e-9)
-        origin, ray = pos[views[ok]], rays[ok]
-        heights = np.array([0.0, self.max_height_m])
-        ends = origin[:, None] + ((heights - origin[:, 2:3]) / ray[:, 2:3])[..., None] * ray[:, None]  # (R', 2, 3)
-        cam = np.einsum("mij,rmkj->rmki", rot, ends[:, None] - pos[None, :, None])  # (R', M, 2, 3)
-        ahead = (cam[..., 2] > 1e-6).all(2)  # (R', M)
-        uv = cam[..., :2] / np.where(cam[..., 2:] > 1e-6, cam[..., 2:], 1.0) * focal[:, None, None] + 0.5
-        start, seg = uv[:, :, 0], uv[:, :, 1] - uv[:, :, 0]  # (R', M, 2)
-        rel = centres[None, None] - start[:, :, None]  # (R', M, N, 2)
-        t = np.clip((rel * seg[:, :, None]).sum(-1) / np.maximum((seg**2).sum(-1), 1e-12)[..., None], 0.0, 1.0)
-        d2 = ((rel - t[..., None] * seg[:, :, None]) ** 2).sum(-1)  # (R', M, N)
-        out = np.zeros((len(views), len(poses), gh * gw))
-        out[ok] = np.where(ahead[..., None], -d2 / (2 * self.band_sigma**2), 0.0)
-        return torch.from_numpy(out).float()
+        out = torch.zeros(len(first_view), len(poses), len(centres))
+        views, p = first_view.numpy().astype(int), xy.double().numpy()
+        for lo in range(0, len(views), chunk):
+            origin, ray = self._rays(views[lo : lo + chunk], p[lo : lo + chunk])
+            ok = np.isfinite(ray).all(1) & (np.nan_to_num(ray[:, 2]) < -1e-9)
+            ends = self._stretch(origin[ok], ray[ok]).reshape(-1, 3)  # (R' * 2, 3)
+            uv, depth = zip(*(q.project(ends, 1) for q in poses), strict=True)  # M x (R' * 2, 2), (R' * 2,)
+            uv = np.stack(uv, 1).reshape(-1, 2, len(poses), 2)  # (R', 2, M, 2)
+            ahead = (np.stack(depth, 1).reshape(-1, 2, len(poses)) > 1e-6).all(1)  # (R', M)
+            d2 = dist2_to_segments(centres, uv[:, 0], uv[:, 1] - uv[:, 0])  # (R', M, N)
+            band = np.where(ahead[..., None], -d2 / (2 * self.band_sigma**2), 0.0)
+            out[lo + np.flatnonzero(ok)] = torch.from_numpy(band).float()
+        return out
+
+
+def unit_cell_centres(grid: tuple[int, int]) -> np.ndarray:
+    """(gh * gw, 2) centres of a (gh, gw) grid's cells in normalized image coordinates (x right,
+    y down, 0..1), row-major."""
+    gh, gw = grid
+    ys, xs = np.meshgrid((np.arange(gh) + 0.5) / gh, (np.arange(gw) + 0.5) / gw, indexing="ij")
+    return np.stack([xs.ravel(), ys.ravel()], 1)
+
+
+def dist2_to_segments(points: np.ndarray, start: np.ndarray, seg: np.ndarray) -> np.ndarray:
+    """Points (N, 2), segments ``start + t seg`` for t in [0, 1] (..., 2) each -> (..., N)
+    squared distances of every point to every segment (a zero-length one is its start)."""
+    rel = points - start[..., None, :]
+    t = np.clip((rel * seg[..., None, :]).sum(-1) / np.maximum((seg**2).sum(-1), 1e-12)[..., None], 0.0, 1.0)
+    return ((rel - t[..., None] * seg[..., None, :]) ** 2).sum(-1)
 
 
 def satellite_extent_m(manifest: dict | None, split: str) -> float | None:
@@ -136,12 +150,12 @@ def satellite_extent_m(manifest: dict | None, split: str) -> float | None:
 
 def pose_prior_for(ds, sat_grid: tuple[int, int]) -> PosePrior:
     """The :class:`PosePrior` of a dataset split (a ``GeoDataset``) whose manifest records its
-    viewpoint grid and satellite extent; ValueError naming what is missing otherwise."""
+    viewpoint grid and satellite extent; UserError naming what is missing otherwise."""
     if not (ds.manifest or {}).get("viewpoints"):
-        raise ValueError(f"{ds.root}: the manifest records no viewpoint grid (camera poses), "
-                         "which the pose prior needs")
+        raise UserError("the manifest records no viewpoint grid (camera poses), which the pose prior needs",
+                        ds.root)
     extent = satellite_extent_m(ds.manifest, ds.split)
     if extent is None:
-        raise ValueError(f"{ds.root}: the manifest records no satellite extent for split {ds.split!r}, "
-                         "which the pose prior needs")
+        raise UserError(f"the manifest records no satellite extent for split {ds.split!r}, which the pose "
+                        "prior needs", ds.root)
     return PosePrior(ds.grid, extent, tuple(sat_grid))

@@ -398,10 +398,7 @@ def train_localizer(cfg: LocalizerTrainConfig, ctx: DistContext | None = None, p
         samples.samples = [s for s in samples.samples if s[0] in keep]
         cache = FeatureCache(loc, train, ctx.device, precision=precision)
         if cfg.pose_prior:
-            try:
-                prior = pose_prior_for(train, loc.sat_grid)
-            except ValueError as exc:
-                raise UserError(str(exc)) from None
+            prior = pose_prior_for(train, loc.sat_grid)
     g_aug = torch.Generator().manual_seed(cfg.seed * 1000 + ctx.rank)
     t0 = time.time()
     with training_loop(run, ctx, start, cfg.steps, f"train localizer ({cfg.stage})", progress) as (bar, logger):
