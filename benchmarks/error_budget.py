@@ -32,6 +32,7 @@ from activegeo.eval.metrics import paired_difference
 from activegeo.geometry import boxes as bx
 from activegeo.geometry.pose_prior import pose_prior_for
 from activegeo.models.blocks import top_box
+from activegeo.models.losses import centre_cell
 from activegeo.models.prompt_encoder import make_prompt_batch
 from activegeo.rollout.policies import FixedKPolicy
 from activegeo.utils.precision import autocast
@@ -62,8 +63,7 @@ def chunk_rows(loc, tok, ds, cache, prior, eps, prompt, precision) -> dict[str, 
     first_view, where = torch.tensor([e.initial_view for e in eps]), batch.location()
     first = prior.log_prior(first_view, where)
     bands = prior.view_log_prior(first_view, where, loc.view_grid)
-    gh, gw = loc.sat_grid
-    cell = (gt[:, 1] * gh).long().clamp(0, gh - 1) * gw + (gt[:, 0] * gw).long().clamp(0, gw - 1)
+    cell = centre_cell(gt, loc.sat_grid)
     known = torch.full_like(first, -1e4).scatter_(1, cell[:, None], 0.0)
     out = {}
     with autocast(precision, sat.device):
