@@ -73,13 +73,21 @@ class Trajectory:
 
 
 def sample_trajectories(samples: TargetViewDataset, batch_size: int, min_obs: int, max_obs: int,
-                        seed: int, step: int, rank: int = 0) -> tuple[list[Trajectory], torch.Generator]:
+                        seed: int, step: int, rank: int = 0, hard: list[int] | None = None,
+                        hard_share: float = 0.0) -> tuple[list[Trajectory], torch.Generator]:
     """Initial (scene, target, view) with enough visibility + T-1 random other available views,
-    T uniform in [min_obs, max_obs] (SPEC §5 stage 1: 2-4 observations)."""
+    T uniform in [min_obs, max_obs] (SPEC §5 stage 1: 2-4 observations).  With ``hard`` (indices
+    into ``samples``) and ``hard_share`` > 0, each initial sample comes from ``hard`` with that
+    probability (else from all)."""
     g = step_generator(seed, step, rank, "multiview-batch")
     ds: GeoDataset = samples.ds
     out = []
-    for i in torch.randint(len(samples), (batch_size,), generator=g).tolist():
+    drawn = torch.randint(len(samples), (batch_size,), generator=g)
+    if hard and hard_share > 0:
+        pick = torch.rand(batch_size, generator=g) < hard_share
+        from_hard = torch.tensor(hard)[torch.randint(len(hard), (batch_size,), generator=g)]
+        drawn = torch.where(pick, from_hard, drawn)
+    for i in drawn.tolist():
         scene, target_id, first = samples.samples[i]
         others = np.flatnonzero(ds.available_views(scene)) + 1
         others = others[others != first]

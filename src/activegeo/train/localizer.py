@@ -22,7 +22,9 @@ import torch
 
 from activegeo.data.dataset import GeoDataset
 from activegeo.data.samples import TargetViewDataset, prompt_item, satellite_target
+from activegeo.eval.ambiguity import is_ambiguous
 from activegeo.geometry.pose_prior import pose_prior_for
+from activegeo.geometry.viewpoints import SatelliteFrame
 from activegeo.models.augment import augment_batch
 from activegeo.models.baselines import kmeans_anchors, needs_anchors
 from activegeo.models.checkpoint import (
@@ -117,6 +119,10 @@ class LocalizerTrainConfig:
     epipolar: bool = False
     """Stage multiview, with the pose prior: Attn_mv's re-id match in every later view adds the
     prompt's epipolar band there, as ``eval --epipolar`` does (ours)."""
+    ambiguous_share: float = 0.0
+    """Stage multiview: share of trajectories that start from an initial view where a look-alike
+    fits the prompt's ground track (``eval.ambiguity``; ours): the cases a later view can
+    resolve, about one in seven of the demo's (target, view) pairs (0 = draw uniformly)."""
     max_scenes: int | None = None
     """Stage multiview: train on at most this many training scenes (bounds the feature cache)."""
     aux_ground: float = 1.0
@@ -312,9 +318,22 @@ def _trajectory_priors(prior, trajs, prompt, loc, epipolar: bool, device) -> dic
     return out
 
 
-def _multiview_step(cfg, loc, samples, tok, cache, step, ctx, precision, prior=None):
+def ambiguous_samples(ds, samples: list[tuple[str, int, int]], prior) -> list[int]:
+    """Indices of the (scene, target, view) samples whose view's target point has a look-alike on
+    its ground track (:func:`activegeo.eval.ambiguity.is_ambiguous`)."""
+    out = []
+    for i, (scene, target_id, view) in enumerate(samples):
+        t = ds.target(scene, target_id)
+        point = t.points[view - 1]
+        frame = SatelliteFrame(prior.extent_m, ds.satellite_size(scene)[0])
+        if point is not None and is_ambiguous(prior, frame, ds.uav_size(scene)[0], t, view, point):
+            out.append(i)
+    return out
+
+
+def _multiview_step(cfg, loc, samples, tok, cache, step, ctx, precision, prior=None, hard=None):
     trajs, g = sample_trajectories(samples, cfg.batch_size, cfg.min_obs, cfg.max_obs, cfg.seed,
-                                   step, ctx.rank)
+                                   step, ctx.rank, hard, cfg.ambiguous_share)
     ds, dev = samples.ds, ctx.device
     feats = cache.get_many([t.scene for t in trajs])
     T = max(len(t.views) for t in trajs)
@@ -358,8 +377,10 @@ def train_localizer(cfg: LocalizerTrainConfig, ctx: DistContext | None = None, p
     """Train (or resume) one localizer run; returns the run folder. Rank 0 saves."""
     if cfg.stage not in ("single", "multiview"):
         raise UserError(f"--stage must be single or multiview (got {cfg.stage!r})")
-    if (cfg.pose_prior or cfg.epipolar) and cfg.stage != "multiview":
-        raise UserError("--pose-prior and --epipolar train in stage multiview only")
+    if (cfg.pose_prior or cfg.epipolar or cfg.ambiguous_share) and cfg.stage != "multiview":
+        raise UserError("--pose-prior, --epipolar and --ambiguous-share train in stage multiview only")
+    if not 0 <= cfg.ambiguous_share <= 1:
+        raise UserError(f"--ambiguous-share must be in [0, 1] (got {cfg.ambiguous_share})")
     if cfg.epipolar and not cfg.pose_prior:
         raise UserError("the epipolar band needs the pose prior (--pose-prior)")
     ctx = ctx or init_distributed()
@@ -389,7 +410,7 @@ def train_localizer(cfg: LocalizerTrainConfig, ctx: DistContext | None = None, p
         run.mkdir(parents=True, exist_ok=True)
         save_run(run, cfg, key, world_size=ctx.world_size, model_resolved=loc.config,
                  precision_resolved=precision)
-    cache = sat_cache = prior = None
+    cache = sat_cache = prior = hard = None
     if cfg.stage == "single" and isinstance(loc.sat_encoder, DualEncoder):
         sat_cache = SatelliteEmbeddingCache(loc.sat_encoder)
     if cfg.stage == "multiview":
@@ -397,8 +418,14 @@ def train_localizer(cfg: LocalizerTrainConfig, ctx: DistContext | None = None, p
         keep = set(scenes)
         samples.samples = [s for s in samples.samples if s[0] in keep]
         cache = FeatureCache(loc, train, ctx.device, precision=precision)
-        if cfg.pose_prior:
+        if cfg.pose_prior or cfg.ambiguous_share > 0:
             prior = pose_prior_for(train, loc.sat_grid)
+        if cfg.ambiguous_share > 0:
+            hard = ambiguous_samples(train, samples.samples, prior)
+            if not hard:
+                raise UserError("--ambiguous-share: no training sample has a look-alike on its prompt's track",
+                                cfg.data)
+        prior = prior if cfg.pose_prior else None
     g_aug = torch.Generator().manual_seed(cfg.seed * 1000 + ctx.rank)
     t0 = time.time()
     with training_loop(run, ctx, start, cfg.steps, f"train localizer ({cfg.stage})", progress) as (bar, logger):
@@ -407,7 +434,7 @@ def train_localizer(cfg: LocalizerTrainConfig, ctx: DistContext | None = None, p
             if cfg.stage == "single":
                 terms = _single_step(cfg, loc, samples, tok, step, ctx, g_aug, precision, sat_cache)
             else:
-                terms = _multiview_step(cfg, loc, samples, tok, cache, step, ctx, precision, prior)
+                terms = _multiview_step(cfg, loc, samples, tok, cache, step, ctx, precision, prior, hard)
             grad_norm = optimizer_step(terms["loss"], params, opt, sched, cfg.grad_clip, ctx, step, run)
             if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps:
                 log_step(logger, bar, ctx, sched, terms, grad_norm, step, start, t0, _gate_charts(loc))
