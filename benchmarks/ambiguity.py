@@ -23,18 +23,11 @@ from pathlib import Path
 import numpy as np
 
 from activegeo.data.dataset import GeoDataset
-from activegeo.eval.ambiguity import episode_ambiguity
+from activegeo.eval.ambiguity import STRATA, dataset_episode_ambiguity, stratum
 from activegeo.eval.metrics import paired_difference
 from activegeo.geometry.pose_prior import pose_prior_for
-from activegeo.geometry.viewpoints import SatelliteFrame
 from activegeo.utils.errors import UserError
 from activegeo.utils.io import read_jsonl
-
-STRATA = ("unambiguous", "resolvable", "unresolvable")
-
-
-def stratum(amb) -> str:
-    return "unambiguous" if not amb.ambiguous else "resolvable" if amb.resolving_views else "unresolvable"
 
 
 def main() -> None:
@@ -60,12 +53,7 @@ def main() -> None:
     common = sorted(set.intersection(*(set(r) for r in rows.values())) & set(episodes))
     strata, flown_resolves = [], {n: [] for n in names}
     for i in common:
-        e = episodes[i]
-        sat_px = ds.satellite_size(e.scene)[0]
-        uav_px = ds.uav_size(e.scene)[0]
-        point = e.point if e.point is not None else ((e.box[0] + e.box[2]) / 2, (e.box[1] + e.box[3]) / 2)
-        amb = episode_ambiguity(prior, SatelliteFrame(prior.extent_m, sat_px), uav_px, ds.target(e.scene, e.target),
-                                e.initial_view, point, ds.available_views(e.scene), args.margin_m)
+        amb = dataset_episode_ambiguity(ds, prior, episodes[i], args.margin_m)
         strata.append(stratum(amb))
         for n in names:
             flown_resolves[n].append(bool(amb.resolving_views & set(rows[n][i]["views"][1:])))

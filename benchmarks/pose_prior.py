@@ -15,7 +15,12 @@ are those of the fixed-k baselines:
   more views can add when each view's target pixel is known;
 - ``k views + the model's re-id tracks``: the same with each later view's pixel taken from the
   localizer's re-identification (its cosine match over the view's cells, a mixture of the
-  cells' tracks): what the model can use today.
+  cells' tracks): what the model can use today;
+- ``k views + band re-id tracks x w``: the same match restricted by the prompt's epipolar band
+  (what ``--epipolar`` adds to Attn_mv), its tracks' log-mixture weighted by ``--track-weight``.
+With ``--by-ambiguity`` every row's difference to ``1 view + its pose prior`` follows on the
+episodes where no look-alike fits the prompt's track and on those a later view can resolve
+(:mod:`activegeo.eval.ambiguity`).
 The last line: perfect re-id with 2 views minus the first view's prior alone.
 """
 
@@ -27,6 +32,7 @@ from bench_localizer import episode_probe_parser, open_episode_probe
 from fusion_ceiling import top_iou
 
 from activegeo.data.samples import satellite_target
+from activegeo.eval.ambiguity import STRATA, dataset_episode_ambiguity, stratum
 from activegeo.eval.metrics import paired_difference
 from activegeo.geometry.pose_prior import pose_prior_for
 from activegeo.models.prompt_encoder import make_prompt_batch
@@ -41,8 +47,15 @@ def cell_tracks(prior, view: int, grid: tuple[int, int]) -> torch.Tensor:
     return prior.log_prior(torch.full((gh * gw,), view), xy).exp()
 
 
+def track_mixture(match: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
+    """Re-id probabilities over a view's cells (B, N), the cells' track probabilities (B, N, Ns)
+    -> the log of their mixture over satellite cells (B, Ns), floored at -1e4."""
+    mix = (match[:, None, :] @ cells)[:, 0]
+    return torch.log(mix / mix.sum(1, keepdim=True)).clamp_min(-1e4)
+
+
 @torch.no_grad()
-def chunk_rows(loc, tok, ds, cache, prior, eps, prompt, precision, tracks) -> dict[str, np.ndarray]:
+def chunk_rows(loc, tok, ds, cache, prior, eps, prompt, precision, tracks, track_weight) -> dict[str, np.ndarray]:
     px, sat_px = loc.config["uav_px"], loc.config["sat_px"]
     feats = cache.get_many([e.scene for e in eps])
     targets = [ds.target(e.scene, e.target) for e in eps]
@@ -57,8 +70,10 @@ def chunk_rows(loc, tok, ds, cache, prior, eps, prompt, precision, tracks) -> di
         out["1 view"] = top_iou(loc.decode(q1, pad, sat), gt)
         first = prior.log_prior(torch.tensor([e.initial_view for e in eps]), batch.location())
         out["1 view + its pose prior"] = top_iou(loc.decode(q1, pad, sat, sat_log_prior=first), gt)
-        perfect, model = first.clone(), first.clone()
+        perfect, model, banded = first.clone(), first.clone(), first.clone()
         target = loc._slot(q1, pad)[1]  # the target's re-id embedding (None without re-id)
+        bands = prior.view_log_prior(torch.tensor([e.initial_view for e in eps]), batch.location(),
+                                     loc.view_grid)  # (B, M, N)
         for step in range(3):
             k = step + 2
             ids = [o[step] for o in later]
@@ -69,15 +84,22 @@ def chunk_rows(loc, tok, ds, cache, prior, eps, prompt, precision, tracks) -> di
             if target is None:
                 continue
             views = torch.stack([f.views[v - 1] for v, f in zip(ids, feats, strict=True)])
-            match = torch.softmax(loc._match(loc._split(views)[1], target), -1)  # (B, N)
-            mix = (match[:, None, :] @ torch.stack([tracks(v) for v in ids]))[:, 0]
-            model = model + torch.log(mix / mix.sum(1, keepdim=True)).clamp_min(-1e4)
+            logits = loc._match(loc._split(views)[1], target)  # (B, N)
+            cells = torch.stack([tracks(v) for v in ids])  # (B, N, Ns)
+            model = model + track_mixture(torch.softmax(logits, -1), cells)
             out[f"{k} views + the model's re-id tracks"] = top_iou(loc.decode(q1, pad, sat, sat_log_prior=model), gt)
+            band = bands[torch.arange(len(eps)), torch.tensor(ids) - 1]
+            banded = banded + track_weight * track_mixture(torch.softmax(logits + band, -1), cells)
+            out[f"{k} views + band re-id tracks x {track_weight:g}"] = top_iou(
+                loc.decode(q1, pad, sat, sat_log_prior=banded), gt)
     return out
 
 
 def main() -> None:
-    args = episode_probe_parser(__doc__.splitlines()[0], episodes=2000).parse_args()
+    ap = episode_probe_parser(__doc__.splitlines()[0], episodes=2000)
+    ap.add_argument("--track-weight", type=float, default=0.25, help="weight of the band re-id tracks' log-mixture")
+    ap.add_argument("--by-ambiguity", action="store_true", help="each row's gain on the ambiguity strata too")
+    args = ap.parse_args()
     probe = open_episode_probe(args)
     loc, tok, ds, cache, eps, precision = probe.loc, probe.tok, probe.ds, probe.cache, probe.episodes, probe.precision
     prior = pose_prior_for(ds, loc.sat_grid)
@@ -89,7 +111,7 @@ def main() -> None:
             memo[view] = cell_tracks(prior, view, grid)
         return memo[view]
 
-    chunks = [chunk_rows(loc, tok, ds, cache, prior, eps[lo:lo + 128], args.prompt, precision, tracks)
+    chunks = [chunk_rows(loc, tok, ds, cache, prior, eps[lo:lo + 128], args.prompt, precision, tracks, args.track_weight)
               for lo in range(0, len(eps), 128)]
     ious = {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}
     scenes = [e.scene for e in eps]
@@ -97,6 +119,18 @@ def main() -> None:
     for k, v in ious.items():
         d = paired_difference(v.tolist(), ious["1 view"].tolist(), scenes)
         print(f"  {k:38s} mIoU {v.mean():.3f}  vs 1 view {d['diff']:+.3f} [{d['lo']:+.3f}, {d['hi']:+.3f}]")
+    if args.by_ambiguity:
+        strata = np.array([stratum(dataset_episode_ambiguity(ds, prior, e)) for e in eps])
+        counts = ", ".join(f"{s} {np.sum(strata == s)}" for s in STRATA)
+        print(f"by ambiguity of the initial view ({counts}), vs 1 view + its pose prior:")
+        ref = ious["1 view + its pose prior"]
+        for k, v in ious.items():
+            cells = []
+            for s in STRATA[:2]:
+                m = strata == s
+                d = paired_difference(v[m].tolist(), ref[m].tolist(), np.array(scenes)[m].tolist()) if m.any() else None
+                cells.append(f"{s} {d['diff']:+.3f} [{d['lo']:+.3f}, {d['hi']:+.3f}]" if d else f"{s} -")
+            print(f"  {k:38s} " + "  ".join(cells))
     d = paired_difference(ious["2 views + GT tracks (perfect re-id)"].tolist(),
                           ious["1 view + its pose prior"].tolist(), scenes)
     print(f"a second view's track with perfect re-id - the first view's prior alone: {d['diff']:+.3f} "

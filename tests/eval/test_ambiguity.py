@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -125,3 +126,27 @@ def test_the_ambiguity_benchmark_splits_two_evaluations_into_strata(tiny_dataset
     bad = subprocess.run([sys.executable, str(script), "--data", str(tiny_dataset), "--runs", str(tmp_path)],
                          capture_output=True, text=True)
     assert bad.returncode != 0 and "not an evaluation folder" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_the_pose_prior_benchmark_on_tiny_adds_band_rows_and_the_strata(tiny_dataset, tmp_path):
+    train = GeoDataset(tiny_dataset, "train")
+    tok = WordTokenizer.build(t.text for t in train.targets if t.text)
+    torch.manual_seed(0)
+    loc = build_localizer(d=16, heads=2, ffn=32, num_queries=4, decoder_layers=1, cnn_widths=[8, 8, 16],
+                          cnn_extra_blocks=0, image_backbone="dual", reid_dim=8, reid_widths=[8, 8, 8],
+                          reid_extra_blocks=0, vocab_size=tok.vocab_size,
+                          uav_px=train.load_view(train.scenes[0], 1).shape[1],
+                          sat_px=train.load_satellite(train.scenes[0]).shape[1])
+    run = tmp_path / "loc"
+    save_localizer(checkpoint_dir(run, 1), loc, tok)
+    publish_checkpoint(run, 1, done=True)
+    script = Path(__file__).parents[2] / "benchmarks" / "pose_prior.py"
+    out = subprocess.run([sys.executable, str(script), "--data", str(tiny_dataset), "--localizer", str(run),
+                          "--split", "train", "--episodes", "30", "--by-ambiguity", "--threads", "1"],
+                         capture_output=True, text=True, check=True).stdout
+    lines = out.splitlines()
+    assert sum("band re-id tracks x 0.25" in line for line in lines) == 6  # 3 rows, then 3 strata rows
+    head = next(i for i, line in enumerate(lines) if line.startswith("by ambiguity"))
+    counts = [int(n) for n in re.findall(r"(?:unambiguous|resolvable|unresolvable) (\d+)", lines[head])]
+    assert sum(counts) == 30
+    assert lines[-1].startswith("a second view's track with perfect re-id")

@@ -84,3 +84,23 @@ def episode_ambiguity(prior: PosePrior, frame: SatelliteFrame, uav_px: int, targ
                  if v != initial_view and available[v - 1] and target.points[v - 1] is not None
                  and not (first & _fitting(prior, centres, uav_px, v, target.points[v - 1], margin_m)).any()}
     return EpisodeAmbiguity(True, frozenset(resolving))
+
+
+STRATA = ("unambiguous", "resolvable", "unresolvable")
+
+
+def stratum(amb: EpisodeAmbiguity) -> str:
+    """One of :data:`STRATA`: no look-alike fits; one does and a later view resolves it; none does."""
+    return "unambiguous" if not amb.ambiguous else "resolvable" if amb.resolving_views else "unresolvable"
+
+
+def dataset_episode_ambiguity(ds, prior: PosePrior, episode, margin_m: float = 4.0) -> EpisodeAmbiguity:
+    """:func:`episode_ambiguity` of a ``GeoDataset`` episode: its prompt point (the box centre
+    where the prompt has no point), the scene's image sizes and available views."""
+    point = episode.point
+    if point is None:
+        box = episode.box
+        point = ((box[0] + box[2]) / 2, (box[1] + box[3]) / 2)
+    frame = SatelliteFrame(prior.extent_m, ds.satellite_size(episode.scene)[0])
+    return episode_ambiguity(prior, frame, ds.uav_size(episode.scene)[0], ds.target(episode.scene, episode.target),
+                             episode.initial_view, point, ds.available_views(episode.scene), margin_m)
