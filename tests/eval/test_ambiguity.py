@@ -3,26 +3,24 @@
 from __future__ import annotations
 
 import re
-import subprocess
-import sys
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
-import torch
 
 from activegeo.cli.main import main as cli_main
 from activegeo.data.dataset import GeoDataset
 from activegeo.data.samples import TargetViewDataset
-from activegeo.eval.ambiguity import episode_ambiguity, is_ambiguous, track_distances
+from activegeo.eval.ambiguity import (
+    ambiguous_samples,
+    episode_ambiguity,
+    is_ambiguous,
+    track_distances,
+)
 from activegeo.geometry.pose_prior import PosePrior, pose_prior_for
 from activegeo.geometry.viewpoints import SatelliteFrame, ViewpointGrid
-from activegeo.models.checkpoint import checkpoint_dir, save_localizer
-from activegeo.models.localizer import build_localizer
-from activegeo.models.tokenizer import WordTokenizer
 from activegeo.train.batches import sample_trajectories
-from activegeo.train.common import publish_checkpoint
-from activegeo.train.localizer import ambiguous_samples
+from benchmark_runner import run_benchmark
+from models.helpers import DUAL_REID, untrained_run
 
 GRID = ViewpointGrid()
 PRIOR = PosePrior(GRID, extent_m=120.0, sat_grid=(16, 16))
@@ -100,50 +98,26 @@ def test_ambiguous_samples_agree_with_is_ambiguous(tiny_dataset):
 
 
 def test_the_ambiguity_benchmark_splits_two_evaluations_into_strata(tiny_dataset, tmp_path):
-    train = GeoDataset(tiny_dataset, "train")
-    tok = WordTokenizer.build(t.text for t in train.targets if t.text)
-    torch.manual_seed(0)
-    loc = build_localizer(d=16, heads=2, ffn=32, num_queries=4, decoder_layers=1, cnn_widths=[8, 8, 16],
-                          cnn_extra_blocks=0, vocab_size=tok.vocab_size,
-                          uav_px=train.load_view(train.scenes[0], 1).shape[1],
-                          sat_px=train.load_satellite(train.scenes[0]).shape[1])
-    run = tmp_path / "loc"
-    save_localizer(checkpoint_dir(run, 1), loc, tok)
-    publish_checkpoint(run, 1, done=True)
+    run = untrained_run(tiny_dataset, tmp_path / "loc")
     evals = []
     for k in (1, 2):
         out = tmp_path / f"fixed{k}"
         assert cli_main(["eval", "--data", str(tiny_dataset), "--localizer", str(run), "--policy", "fixed-k",
                          "--k", str(k), "--out", str(out), "--max-episodes", "40"]) == 0
         evals.append(str(out))
-    script = Path(__file__).parents[2] / "benchmarks" / "ambiguity.py"
-    out = subprocess.run([sys.executable, str(script), "--data", str(tiny_dataset), "--runs", *evals],
-                         capture_output=True, text=True, check=True).stdout
+    out = run_benchmark("ambiguity.py", "--data", tiny_dataset, "--runs", *evals).stdout
     lines = out.splitlines()
     assert "unambiguous" in lines[0] and "resolvable" in lines[0]
     assert any(line.startswith("fixed2") and "all" in line and "[" in line for line in lines)
     assert lines[-1].startswith("resolving every resolvable episode of fixed1")
-    bad = subprocess.run([sys.executable, str(script), "--data", str(tiny_dataset), "--runs", str(tmp_path)],
-                         capture_output=True, text=True)
+    bad = run_benchmark("ambiguity.py", "--data", tiny_dataset, "--runs", tmp_path, check=False)
     assert bad.returncode != 0 and "not an evaluation folder" in bad.stderr and "Traceback" not in bad.stderr
 
 
 def test_the_pose_prior_benchmark_on_tiny_adds_band_rows_and_the_strata(tiny_dataset, tmp_path):
-    train = GeoDataset(tiny_dataset, "train")
-    tok = WordTokenizer.build(t.text for t in train.targets if t.text)
-    torch.manual_seed(0)
-    loc = build_localizer(d=16, heads=2, ffn=32, num_queries=4, decoder_layers=1, cnn_widths=[8, 8, 16],
-                          cnn_extra_blocks=0, image_backbone="dual", reid_dim=8, reid_widths=[8, 8, 8],
-                          reid_extra_blocks=0, vocab_size=tok.vocab_size,
-                          uav_px=train.load_view(train.scenes[0], 1).shape[1],
-                          sat_px=train.load_satellite(train.scenes[0]).shape[1])
-    run = tmp_path / "loc"
-    save_localizer(checkpoint_dir(run, 1), loc, tok)
-    publish_checkpoint(run, 1, done=True)
-    script = Path(__file__).parents[2] / "benchmarks" / "pose_prior.py"
-    out = subprocess.run([sys.executable, str(script), "--data", str(tiny_dataset), "--localizer", str(run),
-                          "--split", "train", "--episodes", "30", "--by-ambiguity", "--threads", "1"],
-                         capture_output=True, text=True, check=True).stdout
+    run = untrained_run(tiny_dataset, tmp_path / "loc", **DUAL_REID)
+    out = run_benchmark("pose_prior.py", "--data", tiny_dataset, "--localizer", run, "--split", "train",
+                        "--episodes", 30, "--by-ambiguity", "--threads", 1).stdout
     lines = out.splitlines()
     assert sum("band re-id tracks x 0.25" in line for line in lines) == 6  # 3 rows, then 3 strata rows
     head = next(i for i, line in enumerate(lines) if line.startswith("by ambiguity"))

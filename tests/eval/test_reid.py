@@ -2,20 +2,13 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
-from pathlib import Path
-
 import numpy as np
-import torch
 
 from activegeo.data.dataset import GeoDataset
 from activegeo.eval.reid import chance_near, near, probe_pairs, score
-from activegeo.models.checkpoint import checkpoint_dir, save_localizer
-from activegeo.models.localizer import build_localizer
 from activegeo.models.reid import point_cell
-from activegeo.models.tokenizer import WordTokenizer
-from activegeo.train.common import publish_checkpoint
+from benchmark_runner import run_benchmark
+from models.helpers import DUAL_REID, untrained_run
 
 
 def test_near_and_chance_hand_worked():
@@ -43,21 +36,9 @@ def test_probe_pairs_answer_with_the_targets_cells(tiny_dataset):
 
 
 def test_the_reid_benchmark_on_tiny_scores_the_localizer_with_and_without_the_band(tiny_dataset, tmp_path):
-    train = GeoDataset(tiny_dataset, "train")
-    tok = WordTokenizer.build(t.text for t in train.targets if t.text)
-    torch.manual_seed(0)
-    loc = build_localizer(d=16, heads=2, ffn=32, num_queries=4, decoder_layers=1, cnn_widths=[8, 8, 16],
-                          cnn_extra_blocks=0, image_backbone="dual", reid_dim=8, reid_widths=[8, 8, 8],
-                          reid_extra_blocks=0, vocab_size=tok.vocab_size,
-                          uav_px=train.load_view(train.scenes[0], 1).shape[1],
-                          sat_px=train.load_satellite(train.scenes[0]).shape[1])
-    run = tmp_path / "loc"
-    save_localizer(checkpoint_dir(run, 1), loc, tok)
-    publish_checkpoint(run, 1, done=True)
-    script = Path(__file__).parents[2] / "benchmarks" / "reid.py"
-    out = subprocess.run([sys.executable, str(script), "--data", str(tiny_dataset), "--localizer", str(run),
-                          "--split", "train", "--pairs", "40", "--pose-prior", "--threads", "1"],
-                         capture_output=True, text=True, check=True).stdout
+    run = untrained_run(tiny_dataset, tmp_path / "loc", **DUAL_REID)
+    out = run_benchmark("reid.py", "--data", tiny_dataset, "--localizer", run, "--split", "train", "--pairs", 40,
+                        "--pose-prior", "--threads", 1).stdout
     rows = {line[:28].strip(): line[28:].split() for line in out.splitlines() if line[:28].strip()}
     for name in ("localizer Attn_mv (d->d)", "localizer Attn_mv + band", "epipolar band alone"):
         top1, within1 = float(rows[name][0]), float(rows[name][1])

@@ -2,11 +2,17 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import torch
 
+from activegeo.data.dataset import GeoDataset
+from activegeo.models.checkpoint import checkpoint_dir, save_localizer
 from activegeo.models.localizer import build_localizer
 from activegeo.models.prompt_encoder import PromptBatch
+from activegeo.models.tokenizer import WordTokenizer
+from activegeo.train.common import publish_checkpoint
 
 TINY = dict(d=32, heads=2, ffn=64, num_queries=4, decoder_layers=1, uav_px=32, sat_px=48,
             vocab_size=20, cnn_widths=[8, 16, 16], max_text_len=8, fourier_freqs=4)
@@ -54,3 +60,21 @@ class MemoryReader:
         for v in self.unavailable.get(scene, []):
             a[v - 1] = False
         return a
+
+DUAL_REID = dict(image_backbone="dual", reid_dim=8, reid_widths=[8, 8, 8], reid_extra_blocks=0)
+"""Model settings of a tiny localizer with the re-id encoder (``image_backbone=dual``)."""
+
+
+def untrained_run(data_root, run, **model) -> Path:
+    """A finished localizer run folder at ``run``: seed-0 untrained weights (``model`` settings
+    over small defaults) on the dataset's image sizes, with its train split's tokenizer."""
+    train = GeoDataset(data_root, "train")
+    tok = WordTokenizer.build(t.text for t in train.targets if t.text)
+    torch.manual_seed(0)
+    settings = dict(d=16, heads=2, ffn=32, num_queries=4, decoder_layers=1, cnn_widths=[8, 8, 16], cnn_extra_blocks=0)
+    loc = build_localizer(**{**settings, **model}, vocab_size=tok.vocab_size,
+                          uav_px=train.load_view(train.scenes[0], 1).shape[1],
+                          sat_px=train.load_satellite(train.scenes[0]).shape[1])
+    save_localizer(checkpoint_dir(run, 1), loc, tok)
+    publish_checkpoint(run, 1, done=True)
+    return Path(run)

@@ -3,16 +3,13 @@
 from __future__ import annotations
 
 import re
-import subprocess
-import sys
-from pathlib import Path
+
+from benchmark_runner import run_benchmark
 
 
 def test_the_throughput_benchmark_measures_every_stage_in_both_precisions(tiny_dataset):
-    script = Path(__file__).parents[2] / "benchmarks" / "train_throughput.py"
-    out = subprocess.run([sys.executable, str(script), "--data", str(tiny_dataset), "--steps", "1",
-                          "--batch-size", "2", "--threads", "1"],
-                         capture_output=True, text=True, check=True).stdout.splitlines()
+    out = run_benchmark("train_throughput.py", "--data", tiny_dataset, "--steps", 1, "--batch-size", 2,
+                        "--threads", 1).stdout.splitlines()
     rows = {line[:40].strip(): line[40:].split() for line in out[2:-1]}
     assert set(rows) == {"base step (stage 0, batch 2)", "the same, satellite embeddings cached",
                          "multi-view step (stage 1, batch 2)", "SFT step (batch 256)", "GRPO rollout batch (8 x 32)",

@@ -104,3 +104,16 @@ def dataset_episode_ambiguity(ds, prior: PosePrior, episode, margin_m: float = 4
     frame = SatelliteFrame(prior.extent_m, ds.satellite_size(episode.scene)[0])
     return episode_ambiguity(prior, frame, ds.uav_size(episode.scene)[0], ds.target(episode.scene, episode.target),
                              episode.initial_view, point, ds.available_views(episode.scene), margin_m)
+
+
+def ambiguous_samples(ds, samples: list[tuple[str, int, int]], prior: PosePrior, margin_m: float = 4.0) -> list[int]:
+    """Indices of the ``(scene, target id, view id)`` training samples of a ``GeoDataset`` whose
+    target point in that view has a look-alike on its ground track (:func:`is_ambiguous`)."""
+    out = []
+    for i, (scene, target_id, view) in enumerate(samples):
+        t = ds.target(scene, target_id)
+        point = t.points[view - 1]
+        frame = SatelliteFrame(prior.extent_m, ds.satellite_size(scene)[0])
+        if point is not None and is_ambiguous(prior, frame, ds.uav_size(scene)[0], t, view, point, margin_m):
+            out.append(i)
+    return out

@@ -22,9 +22,8 @@ import torch
 
 from activegeo.data.dataset import GeoDataset
 from activegeo.data.samples import TargetViewDataset, prompt_item, satellite_target
-from activegeo.eval.ambiguity import is_ambiguous
+from activegeo.eval.ambiguity import ambiguous_samples
 from activegeo.geometry.pose_prior import pose_prior_for
-from activegeo.geometry.viewpoints import SatelliteFrame
 from activegeo.models.augment import augment_batch
 from activegeo.models.baselines import kmeans_anchors, needs_anchors
 from activegeo.models.checkpoint import (
@@ -315,19 +314,6 @@ def _trajectory_priors(prior, trajs, prompt, loc, epipolar: bool, device) -> dic
         for i, t in enumerate(trajs):
             steps[i, : len(t.views)] = bands[i, torch.tensor(t.views) - 1]
         out["view_log_prior"] = steps.to(device)
-    return out
-
-
-def ambiguous_samples(ds, samples: list[tuple[str, int, int]], prior) -> list[int]:
-    """Indices of the (scene, target, view) samples whose view's target point has a look-alike on
-    its ground track (:func:`activegeo.eval.ambiguity.is_ambiguous`)."""
-    out = []
-    for i, (scene, target_id, view) in enumerate(samples):
-        t = ds.target(scene, target_id)
-        point = t.points[view - 1]
-        frame = SatelliteFrame(prior.extent_m, ds.satellite_size(scene)[0])
-        if point is not None and is_ambiguous(prior, frame, ds.uav_size(scene)[0], t, view, point):
-            out.append(i)
     return out
 
 
