@@ -68,12 +68,12 @@ def chunk_rows(loc, tok, ds, cache, prior, eps, prompt, precision, tracks, track
         tokens, pad = loc.encode_prompt(batch)
         q1 = loc.init_query(tokens, pad, torch.stack([f.views[e.initial_view - 1] for e, f in zip(eps, feats, strict=True)]))
         out["1 view"] = top_iou(loc.decode(q1, pad, sat), gt)
-        first = prior.log_prior(torch.tensor([e.initial_view for e in eps]), batch.location())
+        initial = torch.tensor([e.initial_view for e in eps])
+        first = prior.log_prior(initial, batch.location())
         out["1 view + its pose prior"] = top_iou(loc.decode(q1, pad, sat, sat_log_prior=first), gt)
         perfect, model, banded = first.clone(), first.clone(), first.clone()
         target = loc._slot(q1, pad)[1]  # the target's re-id embedding (None without re-id)
-        bands = prior.view_log_prior(torch.tensor([e.initial_view for e in eps]), batch.location(),
-                                     loc.view_grid)  # (B, M, N)
+        bands = prior.view_log_prior(initial, batch.location(), loc.view_grid)  # (B, M, N)
         for step in range(3):
             k = step + 2
             ids = [o[step] for o in later]

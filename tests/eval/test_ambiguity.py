@@ -6,6 +6,7 @@ import re
 from types import SimpleNamespace
 
 import numpy as np
+import torch
 
 from activegeo.cli.main import main as cli_main
 from activegeo.data.dataset import GeoDataset
@@ -77,10 +78,10 @@ def test_a_lookalike_off_the_track_or_none_is_not_ambiguous():
 def test_hard_share_draws_initial_samples_from_the_hard_ones(tiny_dataset):
     samples = TargetViewDataset(GeoDataset(tiny_dataset, "train"))
     plain, _ = sample_trajectories(samples, 16, 2, 3, seed=1, step=5)
-    again, _ = sample_trajectories(samples, 16, 2, 3, seed=1, step=5, hard=[0, 1], hard_share=0.0)
+    again, _ = sample_trajectories(samples, 16, 2, 3, seed=1, step=5, hard=torch.tensor([0, 1]), hard_share=0.0)
     assert [t.views for t in plain] == [t.views for t in again]  # share 0: the uniform stream
     allowed = {samples.samples[i] for i in (3, 7)}
-    trajs, _ = sample_trajectories(samples, 16, 2, 3, seed=1, step=5, hard=[3, 7], hard_share=1.0)
+    trajs, _ = sample_trajectories(samples, 16, 2, 3, seed=1, step=5, hard=torch.tensor([3, 7]), hard_share=1.0)
     assert all((t.scene, t.target, t.views[0]) in allowed for t in trajs)
 
 

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from activegeo.geometry.boxes import xyxy_to_cxcywh
 from activegeo.geometry.pose_prior import PosePrior, dist2_to_segments
 from activegeo.geometry.viewpoints import SatelliteFrame
 
@@ -45,8 +46,7 @@ def track_distances(prior: PosePrior, view_id: int, point_px: tuple[float, float
 
 def box_centres_world(boxes: np.ndarray, frame: SatelliteFrame) -> np.ndarray:
     """(K, 4) xyxy satellite pixels -> (K, 2) world xy of their centres, metres."""
-    boxes = np.asarray(boxes, float).reshape(-1, 4)
-    return frame.pixel_to_world(np.stack([(boxes[:, 0] + boxes[:, 2]) / 2, (boxes[:, 1] + boxes[:, 3]) / 2], 1))
+    return frame.pixel_to_world(xyxy_to_cxcywh(np.asarray(boxes, float).reshape(-1, 4))[:, :2])
 
 
 def _candidate_centres(target, frame: SatelliteFrame) -> np.ndarray:
@@ -64,8 +64,7 @@ def _fitting(prior: PosePrior, centres: np.ndarray, uav_px: int, view_id: int, p
 def is_ambiguous(prior: PosePrior, frame: SatelliteFrame, uav_px: int, target, initial_view: int,
                  point_px: tuple[float, float], margin_m: float = 4.0) -> bool:
     """Whether a look-alike of ``target`` fits the initial view's prompt point (UAV pixels)."""
-    centres = _candidate_centres(target, frame)
-    return len(centres) > 1 and bool(_fitting(prior, centres, uav_px, initial_view, point_px, margin_m).any())
+    return bool(_fitting(prior, _candidate_centres(target, frame), uav_px, initial_view, point_px, margin_m).any())
 
 
 def episode_ambiguity(prior: PosePrior, frame: SatelliteFrame, uav_px: int, target, initial_view: int,
@@ -75,8 +74,6 @@ def episode_ambiguity(prior: PosePrior, frame: SatelliteFrame, uav_px: int, targ
     ``sat_box``, ``lookalike_sat_boxes``, per-view ``points``), the initial view and its prompt
     point (UAV pixels), ``available`` (M,) bool viewpoints of the scene."""
     centres = _candidate_centres(target, frame)
-    if len(centres) == 1:
-        return EpisodeAmbiguity(False, frozenset())
     first = _fitting(prior, centres, uav_px, initial_view, point_px, margin_m)
     if not first.any():
         return EpisodeAmbiguity(False, frozenset())
@@ -97,10 +94,7 @@ def stratum(amb: EpisodeAmbiguity) -> str:
 def dataset_episode_ambiguity(ds, prior: PosePrior, episode, margin_m: float = 4.0) -> EpisodeAmbiguity:
     """:func:`episode_ambiguity` of a ``GeoDataset`` episode: its prompt point (the box centre
     where the prompt has no point), the scene's image sizes and available views."""
-    point = episode.point
-    if point is None:
-        box = episode.box
-        point = ((box[0] + box[2]) / 2, (box[1] + box[3]) / 2)
+    point = episode.point if episode.point is not None else tuple(xyxy_to_cxcywh(np.asarray(episode.box, float))[:2])
     frame = SatelliteFrame(prior.extent_m, ds.satellite_size(episode.scene)[0])
     return episode_ambiguity(prior, frame, ds.uav_size(episode.scene)[0], ds.target(episode.scene, episode.target),
                              episode.initial_view, point, ds.available_views(episode.scene), margin_m)

@@ -73,19 +73,19 @@ class Trajectory:
 
 
 def sample_trajectories(samples: TargetViewDataset, batch_size: int, min_obs: int, max_obs: int,
-                        seed: int, step: int, rank: int = 0, hard: list[int] | None = None,
+                        seed: int, step: int, rank: int = 0, hard: torch.Tensor | None = None,
                         hard_share: float = 0.0) -> tuple[list[Trajectory], torch.Generator]:
     """Initial (scene, target, view) with enough visibility + T-1 random other available views,
-    T uniform in [min_obs, max_obs] (SPEC §5 stage 1: 2-4 observations).  With ``hard`` (indices
-    into ``samples``) and ``hard_share`` > 0, each initial sample comes from ``hard`` with that
+    T uniform in [min_obs, max_obs] (SPEC §5 stage 1: 2-4 observations).  With ``hard`` (long (H,)
+    indices into ``samples``) and ``hard_share`` > 0, each initial sample comes from ``hard`` with that
     probability (else from all)."""
     g = step_generator(seed, step, rank, "multiview-batch")
     ds: GeoDataset = samples.ds
     out = []
     drawn = torch.randint(len(samples), (batch_size,), generator=g)
-    if hard and hard_share > 0:
+    if hard is not None and len(hard) and hard_share > 0:
         pick = torch.rand(batch_size, generator=g) < hard_share
-        from_hard = torch.tensor(hard)[torch.randint(len(hard), (batch_size,), generator=g)]
+        from_hard = hard[torch.randint(len(hard), (batch_size,), generator=g)]
         drawn = torch.where(pick, from_hard, drawn)
     for i in drawn.tolist():
         scene, target_id, first = samples.samples[i]

@@ -404,14 +404,14 @@ def train_localizer(cfg: LocalizerTrainConfig, ctx: DistContext | None = None, p
         keep = set(scenes)
         samples.samples = [s for s in samples.samples if s[0] in keep]
         cache = FeatureCache(loc, train, ctx.device, precision=precision)
-        if cfg.pose_prior or cfg.ambiguous_share > 0:
+        if cfg.pose_prior:
             prior = pose_prior_for(train, loc.sat_grid)
         if cfg.ambiguous_share > 0:
-            hard = ambiguous_samples(train, samples.samples, prior)
-            if not hard:
+            found = ambiguous_samples(train, samples.samples, prior or pose_prior_for(train, loc.sat_grid))
+            if not found:
                 raise UserError("--ambiguous-share: no training sample has a look-alike on its prompt's track",
                                 cfg.data)
-        prior = prior if cfg.pose_prior else None
+            hard = torch.tensor(found)  # built once: the sampler indexes it every step
     g_aug = torch.Generator().manual_seed(cfg.seed * 1000 + ctx.rank)
     t0 = time.time()
     with training_loop(run, ctx, start, cfg.steps, f"train localizer ({cfg.stage})", progress) as (bar, logger):
