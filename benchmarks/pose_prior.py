@@ -21,10 +21,16 @@ are those of the fixed-k baselines:
 With ``--by-ambiguity`` every row's difference to ``1 view + its pose prior`` follows on the
 episodes where no look-alike fits the prompt's track and on those a later view can resolve
 (:mod:`activegeo.eval.ambiguity`).
+``--pose-noise-deg D`` gives every ray a yaw and pitch error ~ N(0, D degrees), the same for
+one view's pixel and independent across views (the poses a drone measures rather than knows;
+:class:`~activegeo.geometry.pose_prior.PosePrior`), ``--sigma-m`` and ``--band-sigma`` widen the
+tube and the band to match.
 The last line: perfect re-id with 2 views minus the first view's prior alone.
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 import torch
@@ -99,10 +105,15 @@ def main() -> None:
     ap = episode_probe_parser(__doc__.splitlines()[0], episodes=2000)
     ap.add_argument("--track-weight", type=float, default=0.25, help="weight of the band re-id tracks' log-mixture")
     ap.add_argument("--by-ambiguity", action="store_true", help="each row's gain on the ambiguity strata too")
+    ap.add_argument("--pose-noise-deg", type=float, default=0.0, help="yaw and pitch error of each view's pose, sd")
+    ap.add_argument("--sigma-m", type=float, default=None, help="the satellite tube's width (default: the prior's)")
+    ap.add_argument("--band-sigma", type=float, default=None, help="the band's width, image widths (default: the prior's)")
     args = ap.parse_args()
     probe = open_episode_probe(args)
     loc, tok, ds, cache, eps, precision = probe.loc, probe.tok, probe.ds, probe.cache, probe.episodes, probe.precision
     prior = pose_prior_for(ds, loc.sat_grid)
+    prior = dataclasses.replace(prior, pose_noise_deg=args.pose_noise_deg, sigma_m=args.sigma_m or prior.sigma_m,
+                                band_sigma=args.band_sigma or prior.band_sigma)
     grid = loc.uav_encoder.grid(loc.config["uav_px"])
     memo: dict[int, torch.Tensor] = {}
 
@@ -115,7 +126,9 @@ def main() -> None:
               for lo in range(0, len(eps), 128)]
     ious = {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}
     scenes = [e.scene for e in eps]
-    print(f"{args.localizer} on {args.split} ({len(eps)} episodes, prompt {args.prompt}; later views = fixed-k's)")
+    noise = f"; pose noise {args.pose_noise_deg:g} deg, tube {prior.sigma_m:g} m, band {prior.band_sigma:g}" \
+        if args.pose_noise_deg else ""
+    print(f"{args.localizer} on {args.split} ({len(eps)} episodes, prompt {args.prompt}; later views = fixed-k's{noise})")
     for k, v in ious.items():
         d = paired_difference(v.tolist(), ious["1 view"].tolist(), scenes)
         print(f"  {k:38s} mIoU {v.mean():.3f}  vs 1 view {d['diff']:+.3f} [{d['lo']:+.3f}, {d['hi']:+.3f}]")

@@ -125,3 +125,8 @@ def test_the_pose_prior_benchmark_on_tiny_adds_band_rows_and_the_strata(tiny_dat
     counts = [int(n) for n in re.findall(r"(?:unambiguous|resolvable|unresolvable) (\d+)", lines[head])]
     assert sum(counts) == 30
     assert lines[-1].startswith("a second view's track with perfect re-id")
+    noisy = run_benchmark("pose_prior.py", "--data", tiny_dataset, "--localizer", run, "--split", "train",
+                          "--episodes", 30, "--threads", 1, "--pose-noise-deg", 2, "--sigma-m", 6).stdout.splitlines()
+    assert "pose noise 2 deg, tube 6 m, band 0.05" in noisy[0]
+    exact, turned = (next(line for line in text if "1 view + its pose prior" in line) for text in (lines, noisy))
+    assert exact != turned  # the tube and the tracks moved

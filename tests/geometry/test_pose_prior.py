@@ -96,3 +96,25 @@ def test_a_manifest_without_camera_poses_gets_one_line_naming_it(tmp_path):
     ds = SimpleNamespace(root=tmp_path, split="test", manifest={"splits": {}})
     with pytest.raises(UserError, match="^" + re.escape(f"{tmp_path}: the manifest records no viewpoint grid")):
         pose_prior_for(ds, (16, 16))
+
+
+def test_pose_noise_turns_each_ray_by_a_fixed_yaw_and_pitch_of_the_asked_spread():
+    noisy = PosePrior(ViewpointGrid(), extent_m=120.0, sat_grid=(16, 16), pose_noise_deg=2.0)
+    xy = np.random.default_rng(0).uniform(0.2, 0.8, (4000, 2))
+    views = np.full(len(xy), 7)
+
+    def errors_deg(view: int) -> tuple[np.ndarray, np.ndarray]:
+        (_, exact), (_, turned) = PRIOR._rays(views * 0 + view, xy), noisy._rays(views * 0 + view, xy)
+        np.testing.assert_allclose(np.linalg.norm(turned, axis=1), np.linalg.norm(exact, axis=1))
+        turn = np.arctan2(turned[:, 1], turned[:, 0]) - np.arctan2(exact[:, 1], exact[:, 0])
+        tilt = np.arctan2(turned[:, 2], np.hypot(*turned[:, :2].T)) - np.arctan2(exact[:, 2], np.hypot(*exact[:, :2].T))
+        return np.degrees(np.angle(np.exp(1j * turn))), np.degrees(tilt)
+
+    yaw, pitch = errors_deg(7)
+    for err in (yaw, pitch):
+        assert abs(err.mean()) < 0.1 and abs(err.std() - 2.0) < 0.1
+    assert np.corrcoef(yaw, pitch)[0, 1] ** 2 < 0.01
+    np.testing.assert_array_equal(errors_deg(7)[0], yaw)  # the same pixel of a view: the same error
+    assert np.corrcoef(errors_deg(8)[0], yaw)[0, 1] ** 2 < 0.01  # another view: an independent one
+    unknown = noisy.log_prior(torch.tensor([7]), torch.tensor([[math.nan, math.nan]]))
+    assert torch.equal(unknown, torch.zeros_like(unknown))

@@ -15,6 +15,12 @@ The same ray seen from another camera is the prompt's *epipolar band*:
 (``band_sigma`` image widths), so re-identifying the target in the later view only has to
 choose among the cells the first view allows.
 
+``pose_noise_deg`` (0 = the exact poses) turns the known poses into a drone's measured ones:
+each ray is turned by a yaw and a pitch error ~ N(0, ``pose_noise_deg``) drawn from a hash of
+(viewpoint id, pixel), so the same pixel of the same view always gets the same error and
+another view an independent one (compass and gimbal errors of ~2 degrees move a track by
+~4 m across and more along it at 110 m).
+
 World frame as in :mod:`activegeo.geometry.viewpoints`: x east, y north, metres, origin at
 the scene centre; the satellite is a north-up square of side ``extent_m`` centred there.
 """
@@ -22,6 +28,7 @@ the scene centre; the satellite is a north-up square of side ``extent_m`` centre
 from __future__ import annotations
 
 import math
+import zlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -47,6 +54,8 @@ class PosePrior:
     band_sigma: float = 0.05
     """Epipolar band width in image widths: the later view's target point is off the first
     view's ray by up to half the object (2.5-7.5 m, 0.02-0.07 widths at 110 m)."""
+    pose_noise_deg: float = 0.0
+    """Standard deviation of each ray's yaw and pitch error, degrees (0 = exact poses)."""
 
     def _rays(self, view_ids: np.ndarray, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(R,) 1-based viewpoint ids, (R, 2) normalized drone points (x right, y down) -> the
@@ -55,7 +64,26 @@ class PosePrior:
         f = np.array([0.5 / math.tan(math.radians(q.fov_deg) / 2) for q in poses])  # focal, image widths
         local = np.stack([(xy[:, 0] - 0.5) / f, (xy[:, 1] - 0.5) / f, np.ones(len(poses))], 1)
         rot = np.stack([q.rotation for q in poses]).reshape(-1, 3, 3)
-        return np.stack([q.position for q in poses]).reshape(-1, 3), (rot.transpose(0, 2, 1) @ local[..., None])[..., 0]
+        rays = (rot.transpose(0, 2, 1) @ local[..., None])[..., 0]
+        if self.pose_noise_deg:
+            rays = self._turned(view_ids, xy, rays)
+        return np.stack([q.position for q in poses]).reshape(-1, 3), rays
+
+    def _turned(self, view_ids: np.ndarray, xy: np.ndarray, rays: np.ndarray) -> np.ndarray:
+        """Rays (R, 3) turned by their (viewpoint id, pixel)'s yaw and pitch errors (radians ~
+        N(0, ``pose_noise_deg``)); rows with a non-finite pixel are left as they are."""
+        errors = np.zeros((len(rays), 2))
+        for i, (v, p) in enumerate(zip(view_ids, xy, strict=True)):
+            if np.isfinite(p).all():
+                key = zlib.crc32(f"{int(v)} {p[0]:.6f} {p[1]:.6f}".encode())
+                errors[i] = np.random.default_rng(key).normal(0.0, math.radians(self.pose_noise_deg), 2)
+        yaw, pitch = errors[:, 0], errors[:, 1]
+        horiz = np.hypot(rays[:, 0], rays[:, 1])
+        azimuth = np.arctan2(rays[:, 1], rays[:, 0]) + yaw
+        elevation = np.arctan2(rays[:, 2], horiz) + pitch
+        norm = np.linalg.norm(rays, axis=1)
+        return norm[:, None] * np.stack([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth),
+                                         np.sin(elevation)], 1)
 
     def _stretch(self, origin: np.ndarray, ray: np.ndarray) -> np.ndarray:
         """Cameras (R, 3) and downward rays (R, 3) -> the rays' points (R, 2, 3) at heights 0 and
