@@ -15,9 +15,10 @@ are those of the fixed-k baselines:
   more views can add when each view's target pixel is known;
 - ``k views + the model's re-id tracks``: the same with each later view's pixel taken from the
   localizer's re-identification (its cosine match over the view's cells, a mixture of the
-  cells' tracks): what the model can use today;
+  cells' tracks, :class:`~activegeo.geometry.pose_prior.ViewTracks` at weight 1, no band);
 - ``k views + band re-id tracks x w``: the same match restricted by the prompt's epipolar band
-  (what ``--epipolar`` adds to Attn_mv), its tracks' log-mixture weighted by ``--track-weight``.
+  (sharpened to ``track_band_sigma``), its tracks' log-mixture weighted by ``--track-weight``:
+  the view tracks that ``activegeo eval --view-tracks w`` adds, with Q_1 decoded.
 With ``--by-ambiguity`` every row's difference to ``1 view + its pose prior`` follows on the
 episodes where no look-alike fits the prompt's track and on those a later view can resolve
 (:mod:`activegeo.eval.ambiguity`).
@@ -40,28 +41,14 @@ from fusion_ceiling import top_iou
 from activegeo.data.samples import satellite_target
 from activegeo.eval.ambiguity import STRATA, dataset_episode_ambiguity, stratum
 from activegeo.eval.metrics import paired_difference
-from activegeo.geometry.pose_prior import pose_prior_for
+from activegeo.geometry.pose_prior import VIEW_TRACKS_WEIGHT, ViewTracks, pose_prior_for
 from activegeo.models.prompt_encoder import make_prompt_batch
 from activegeo.rollout.policies import FixedKPolicy
 from activegeo.utils.precision import autocast
 
 
-def cell_tracks(prior, view: int, grid: tuple[int, int]) -> torch.Tensor:
-    """(N, Ns) probabilities of the track of every drone cell's centre of ``view``."""
-    gh, gw = grid
-    xy = torch.tensor([((c % gw + 0.5) / gw, (c // gw + 0.5) / gh) for c in range(gh * gw)])
-    return prior.log_prior(torch.full((gh * gw,), view), xy).exp()
-
-
-def track_mixture(match: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
-    """Re-id probabilities over a view's cells (B, N), the cells' track probabilities (B, N, Ns)
-    -> the log of their mixture over satellite cells (B, Ns), floored at -1e4."""
-    mix = (match[:, None, :] @ cells)[:, 0]
-    return torch.log(mix / mix.sum(1, keepdim=True)).clamp_min(-1e4)
-
-
 @torch.no_grad()
-def chunk_rows(loc, tok, ds, cache, prior, eps, prompt, precision, tracks, track_weight) -> dict[str, np.ndarray]:
+def chunk_rows(loc, tok, ds, cache, prior, eps, prompt, precision, unbanded, banded_tracks) -> dict[str, np.ndarray]:
     px, sat_px = loc.config["uav_px"], loc.config["sat_px"]
     feats = cache.get_many([e.scene for e in eps])
     targets = [ds.target(e.scene, e.target) for e in eps]
@@ -91,19 +78,19 @@ def chunk_rows(loc, tok, ds, cache, prior, eps, prompt, precision, tracks, track
                 continue
             views = torch.stack([f.views[v - 1] for v, f in zip(ids, feats, strict=True)])
             logits = loc._match(loc._split(views)[1], target)  # (B, N)
-            cells = torch.stack([tracks(v) for v in ids])  # (B, N, Ns)
-            model = model + track_mixture(torch.softmax(logits, -1), cells)
+            ids = torch.tensor(ids)
+            model = model + unbanded.log_prior(ids, logits)
             out[f"{k} views + the model's re-id tracks"] = top_iou(loc.decode(q1, pad, sat, sat_log_prior=model), gt)
-            band = bands[torch.arange(len(eps)), torch.tensor(ids) - 1]
-            banded = banded + track_weight * track_mixture(torch.softmax(logits + band, -1), cells)
-            out[f"{k} views + band re-id tracks x {track_weight:g}"] = top_iou(
+            banded = banded + banded_tracks.log_prior(ids, logits, bands[torch.arange(len(eps)), ids - 1])
+            out[f"{k} views + band re-id tracks x {banded_tracks.weight:g}"] = top_iou(
                 loc.decode(q1, pad, sat, sat_log_prior=banded), gt)
     return out
 
 
 def main() -> None:
     ap = episode_probe_parser(__doc__.splitlines()[0], episodes=2000)
-    ap.add_argument("--track-weight", type=float, default=0.25, help="weight of the band re-id tracks' log-mixture")
+    ap.add_argument("--track-weight", type=float, default=VIEW_TRACKS_WEIGHT,
+                    help="weight of the band re-id tracks' log-mixture (the engine's --view-tracks)")
     ap.add_argument("--by-ambiguity", action="store_true", help="each row's gain on the ambiguity strata too")
     ap.add_argument("--pose-noise-deg", type=float, default=0.0, help="yaw and pitch error of each view's pose, sd")
     ap.add_argument("--sigma-m", type=float, default=None, help="the satellite tube's width (default: the prior's)")
@@ -114,15 +101,9 @@ def main() -> None:
     prior = pose_prior_for(ds, loc.sat_grid)
     prior = dataclasses.replace(prior, pose_noise_deg=args.pose_noise_deg, sigma_m=args.sigma_m or prior.sigma_m,
                                 band_sigma=args.band_sigma or prior.band_sigma)
-    grid = loc.uav_encoder.grid(loc.config["uav_px"])
-    memo: dict[int, torch.Tensor] = {}
-
-    def tracks(view: int) -> torch.Tensor:
-        if view not in memo:
-            memo[view] = cell_tracks(prior, view, grid)
-        return memo[view]
-
-    chunks = [chunk_rows(loc, tok, ds, cache, prior, eps[lo:lo + 128], args.prompt, precision, tracks, args.track_weight)
+    banded = prior.view_tracks(loc.view_grid, args.track_weight)
+    unbanded = ViewTracks(banded.cells, 1.0)
+    chunks = [chunk_rows(loc, tok, ds, cache, prior, eps[lo:lo + 128], args.prompt, precision, unbanded, banded)
               for lo in range(0, len(eps), 128)]
     ious = {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}
     scenes = [e.scene for e in eps]

@@ -20,7 +20,7 @@ import torch
 from PIL import Image
 
 from activegeo.geometry.boxes import denormalize, normalize
-from activegeo.geometry.pose_prior import PosePrior
+from activegeo.geometry.pose_prior import VIEW_TRACKS_WEIGHT, PosePrior
 from activegeo.models.checkpoint import load_trained_localizer
 from activegeo.models.feature_cache import SceneFeatures, images_to_tensor
 from activegeo.models.prompt_encoder import make_prompt_batch
@@ -110,7 +110,8 @@ class Agent:
     def localize(self, satellite: np.ndarray, first_view: np.ndarray, prompt: dict,
                  acquire: Callable[[int], np.ndarray], initial_view: int = 1,
                  available: Sequence[int] | None = None, max_obs: int = 7,
-                 pose_prior: PosePrior | None = None, epipolar: bool = True) -> LocalizationResult:
+                 pose_prior: PosePrior | None = None, epipolar: bool = True,
+                 view_tracks: float = VIEW_TRACKS_WEIGHT) -> LocalizationResult:
         """Localize the prompted object on ``satellite``.
 
         satellite np.uint8 (S, S, 3), north up; first_view np.uint8 (H, W, 3) taken at
@@ -119,8 +120,9 @@ class Agent:
         (default: all).  ``pose_prior``: your viewpoint grid's camera geometry and the
         satellite's extent, ``PosePrior(grid, extent_m, agent.loc.sat_grid)``, to add the
         prompt's pose prior as ``activegeo eval --pose-prior`` does, and with ``epipolar`` its
-        epipolar band in every later view (``--epipolar``; the demo's policies were trained
-        with both).
+        epipolar band in every later view (``--epipolar``), and with ``view_tracks`` > 0 every
+        later view's re-id match as ground tracks at that weight (``--view-tracks``; the demo's
+        policies were trained with all three).
         """
         h, w = np.asarray(first_view).shape[:2]
         if not 1 <= initial_view <= self.num_views:
@@ -147,6 +149,8 @@ class Agent:
             priors["sat_log_prior"] = pose_prior.log_prior(first, where).to(self.device)
             if epipolar:
                 priors["view_log_prior"] = pose_prior.view_log_prior(first, where, self.loc.view_grid).to(self.device)
+            if view_tracks:
+                priors["view_tracks"] = pose_prior.view_tracks(self.loc.view_grid, view_tracks)
         rec = run_episodes(self.loc, cache, [EpisodeSpec(0, _SCENE, initial_view)], batch.to(self.device),
                            self.policy, self.sat_px, max_obs=max_obs, batch_size=1, **priors)[0]
         # model satellite pixels -> the caller's satellite pixels

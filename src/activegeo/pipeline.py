@@ -24,6 +24,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from activegeo.geometry.pose_prior import VIEW_TRACKS_WEIGHT
 from activegeo.utils.config import describe_difference, settings_key, without_unset
 from activegeo.utils.errors import UserError
 from activegeo.utils.io import atomic_write_json, read_json
@@ -86,7 +87,8 @@ class Workspace:
 
     def __init__(self, out: str | Path, preset: str, seed: int = 0, workers: int = 2,
                  log: StageLog | None = None, progress: bool = True, data: str | Path | None = None,
-                 reid: bool = True, pose_prior: bool = True, epipolar: bool = True):
+                 reid: bool = True, pose_prior: bool = True, epipolar: bool = True,
+                 view_tracks: float = VIEW_TRACKS_WEIGHT):
         """``data``: the dataset folder when it is not ``OUT/data`` (the seeds table trains
         every seed on the first seed's data).  ``reid``: MoPT localizers use the view-robust
         encoder (ours: ``image_backbone=dual`` with this workspace's encoder run, and the
@@ -96,9 +98,13 @@ class Workspace:
         :mod:`activegeo.geometry.pose_prior`); False = the paper's localizer alone.
         ``epipolar`` (with the pose prior): every later view's re-id match adds the prompt's
         epipolar band there (ours, ``PosePrior.view_log_prior``).  Stage multiview trains
-        with both, as its evaluations use them."""
+        with both, as its evaluations use them.  ``view_tracks`` (with the pose prior): the
+        weight at which every later view's re-id match joins the satellite prior as ground
+        tracks in the policy stages and evaluations (ours, ``PosePrior.view_tracks``; 0 = off);
+        stage multiview trains without them."""
         self.out, self.preset, self.seed, self.workers = Path(out), preset, seed, workers
         self.reid, self.pose_prior, self.epipolar = reid, pose_prior, pose_prior and epipolar
+        self.view_tracks = view_tracks if pose_prior else 0.0
         self._data = Path(data) if data is not None else self.out / "data"
         self.log = log or StageLog()
         self.progress = progress
@@ -196,7 +202,8 @@ class Workspace:
     def _policy_stage(self, overrides: dict) -> dict:
         """An oracle / SFT / GRPO config's overrides, with this workspace's pose prior and
         epipolar band unless given."""
-        return {"pose_prior": self.pose_prior, "epipolar": self.epipolar, **overrides}
+        return {"pose_prior": self.pose_prior, "epipolar": self.epipolar, "view_tracks": self.view_tracks,
+                **overrides}
 
     def oracle(self, name: str, localizer: str, **overrides) -> Path:
         from activegeo.train.common import run_key
@@ -234,7 +241,7 @@ class Workspace:
         """Evaluate (or reuse) ``policy`` -> its metrics.json contents plus ``name``.
 
         ``policy`` is a built-in name or the name of a policy run of this workspace;
-        ``pose_prior`` None = the workspace's (with its epipolar band); False = neither.
+        ``pose_prior`` None = the workspace's (with its epipolar band and view tracks); False = none.
         """
         from activegeo.data.dataset import GeoDataset
         from activegeo.eval.policies import BUILTIN, make_policy
@@ -247,6 +254,7 @@ class Workspace:
         limit = max_episodes or EVAL_EPISODES.get(self.preset, {}).get(split)
         prior = self.pose_prior if pose_prior is None else pose_prior
         band = self.epipolar and prior
+        tracks = self.view_tracks if prior else 0.0
         # what the numbers depend on (the label and extra columns are presentation)
         key = settings_key(without_unset({
             "split": split, "prompt": prompt, "seed": self.seed, "max_episodes": limit,
@@ -254,7 +262,7 @@ class Workspace:
             "policy": policy if policy in BUILTIN else input_identity(self.run_path(policy)),
             "k": str(k) if policy == "fixed-k" else None,
             "precision": resolve_precision("auto", "cpu"),  # evaluations load on the CPU
-            "pose_prior": prior, "epipolar": band}))
+            "pose_prior": prior, "epipolar": band, "view_tracks": tracks}))
         if self._matches(f"eval {name}", out, key) and (out / "metrics.json").is_file():
             self.log.run(f"eval {name}", True, lambda: None)
             return {**read_json(out / "metrics.json"), "name": name}
@@ -277,11 +285,11 @@ class Workspace:
             t0 = time.time()
             metrics, records = evaluate(loc, tok, ds, engine_policy, prompt, cache=self._caches[cache_key],
                                         max_episodes=limit, precision=precision, pose_prior=prior,
-                                        epipolar=band)
+                                        epipolar=band, view_tracks=tracks)
             config = without_unset({"split": split, "prompt": prompt, "localizer": str(self.run_path(localizer)),
                                     "data": str(self.data), "seed": self.seed, "max_episodes": limit,
                                     "precision_resolved": precision, "pose_prior": prior,
-                                    "epipolar": band, **desc})
+                                    "epipolar": band, "view_tracks": tracks, **desc})
             metrics = {"split": split, "prompt": prompt, **desc, "label": label or name, **(extra or {}),
                        **metrics, "seconds": round(time.time() - t0, 2)}
             write_results(out, metrics, records, config)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from activegeo.geometry.pose_prior import PosePrior, pose_prior_for, satellite_extent_m
+from activegeo.geometry.pose_prior import PosePrior, ViewTracks, pose_prior_for, satellite_extent_m
 from activegeo.geometry.viewpoints import ViewpointGrid
 from activegeo.utils.errors import UserError
 
@@ -118,3 +118,26 @@ def test_pose_noise_turns_each_ray_by_a_fixed_yaw_and_pitch_of_the_asked_spread(
     assert np.corrcoef(errors_deg(8)[0], yaw)[0, 1] ** 2 < 0.01  # another view: an independent one
     unknown = noisy.log_prior(torch.tensor([7]), torch.tensor([[math.nan, math.nan]]))
     assert torch.equal(unknown, torch.zeros_like(unknown))
+
+
+def test_view_tracks_mix_the_matched_cells_tracks_hand_worked():
+    # view 2 of M = 2, N = 2 cells, Ns = 2 satellite cells: cell 0's track is (0.9, 0.1), cell 1's (0.2, 0.8)
+    cells = torch.tensor([[[0.5, 0.5], [0.5, 0.5]], [[0.9, 0.1], [0.2, 0.8]]])
+    tracks = ViewTracks(cells, weight=0.5, band_scale=2.0)
+    even = tracks.log_prior(torch.tensor([2]), torch.zeros(1, 2))  # match 1/2, 1/2 -> mix (0.55, 0.45)
+    torch.testing.assert_close(even, 0.5 * torch.log(torch.tensor([[0.55, 0.45]])))
+    # the band (0, -ln 3) at scale 2 makes the match (0.9, 0.1) -> mix (0.83, 0.17)
+    banded = tracks.log_prior(torch.tensor([2]), torch.zeros(1, 2), torch.tensor([[0.0, -math.log(3.0)]]))
+    torch.testing.assert_close(banded, 0.5 * torch.log(torch.tensor([[0.83, 0.17]])))
+
+
+def test_every_view_cell_s_track_is_the_log_prior_of_its_centre():
+    cells = PRIOR.cell_tracks((8, 8))
+    assert cells.shape == (54, 64, 256)
+    torch.testing.assert_close(cells.sum(-1), torch.ones(54, 64))
+    for view, cell in ((1, 0), (20, 27), (54, 63)):
+        centre = torch.tensor([[(cell % 8 + 0.5) / 8, (cell // 8 + 0.5) / 8]])
+        torch.testing.assert_close(cells[view - 1, cell], PRIOR.log_prior(torch.tensor([view]), centre)[0].exp())
+    assert PRIOR.cell_tracks((8, 8)) is cells  # computed once per prior and grid
+    tracks = PRIOR.view_tracks((8, 8), 0.25)
+    assert tracks.cells is cells and tracks.weight == 0.25 and tracks.band_scale == pytest.approx((0.05 / 0.02) ** 2)

@@ -5,17 +5,18 @@ import torch
 from gymnasium.utils.env_checker import check_env
 
 from activegeo.env import ActiveGeoEnv
+from activegeo.geometry.pose_prior import ViewTracks
 from activegeo.models.feature_cache import FeatureCache
 from activegeo.policy import ActionPolicy, PolicyConfig
 from activegeo.rollout.engine import EpisodeBatch, EpisodeSpec, run_episodes
 from activegeo.rollout.policies import LearnedPolicy, OraclePolicy
-from models.helpers import TINY, MemoryReader, random_prompt, tiny_localizer
+from models.helpers import DUAL_REID, TINY, MemoryReader, random_prompt, tiny_localizer
 
 M, SAT = 6, TINY["sat_px"]
 
 
-def _world(n_scenes=4, per_scene=3):
-    loc = tiny_localizer().eval()
+def _world(n_scenes=4, per_scene=3, **model):
+    loc = tiny_localizer(**model).eval()
     scenes = [f"s{i}" for i in range(n_scenes)]
     reader = MemoryReader(scenes, num_views=M, unavailable={"s1": [4]})
     cache = FeatureCache(loc, reader, "cpu")
@@ -115,3 +116,39 @@ def test_each_read_view_gets_its_own_band_and_restarted_rows_need_theirs():
     with pytest.raises(ValueError, match="view_log_prior"):
         batch.restart(torch.tensor([1]), [eps[0]], tokens[:1].detach(), pad[:1])
     batch.restart(torch.tensor([1]), [eps[0]], tokens[:1].detach(), pad[:1], view_log_prior=bands[:1])
+
+
+def test_a_read_view_s_tracks_join_the_prior_of_its_decode_every_later_one_and_the_lookahead():
+    loc, cache, eps, prompt = _world(n_scenes=1, per_scene=2, **DUAL_REID)
+    tokens, pad = loc.encode_prompt(prompt)
+    n = loc.view_grid[0] * loc.view_grid[1]
+    g = torch.Generator().manual_seed(0)
+    tracks = ViewTracks(torch.softmax(3 * torch.randn(M, n, 36, generator=g), -1), 0.25, band_scale=4.0)
+    prior, bands = torch.randn(2, 36, generator=g), torch.randn(2, M, n, generator=g)
+    eps = [EpisodeSpec(e.episode, e.scene, e.initial_view, e.gt_box) for e in eps]
+
+    def batch(view_tracks):
+        return EpisodeBatch(loc, cache, eps, tokens.detach(), pad.clone(), SAT, sat_log_prior=prior,
+                            view_log_prior=bands, view_tracks=view_tracks)
+
+    rows, first, second = torch.tensor([0, 1]), torch.tensor([3, 4]), torch.tensor([5, 6])
+    b = batch(tracks)
+    ahead = b._lookahead(rows, first[:, None], torch.ones(2, 1, dtype=torch.bool))[:, 0]
+    expect = prior.clone()
+    for views in (first, second):
+        q = b.Q.clone()
+        b.observe(rows, views)
+        with torch.no_grad():
+            logits = torch.cat([loc.reid_logits(q[r:r + 1], b.pad[r:r + 1], cache.get(eps[r].scene).views[v - 1][None])
+                                for r, v in zip(rows.tolist(), views.tolist(), strict=True)])
+        expect = expect + tracks.log_prior(views, logits, bands[rows, views - 1])
+        torch.testing.assert_close(b.prior, expect, atol=1e-4, rtol=1e-4)
+    assert [r.ious[1] for r in b.records] == pytest.approx(ahead.tolist(), abs=1e-5)
+    plain, zero = batch(None), batch(ViewTracks(tracks.cells, 0.0))
+    for other in (plain, zero):
+        other.observe(rows, first)
+    boxes = {name: torch.tensor([r.boxes[:2] for r in x.records]) for name, x in (("b", b), ("plain", plain), ("zero", zero))}
+    torch.testing.assert_close(boxes["zero"], boxes["plain"], atol=1e-4, rtol=0)
+    assert not torch.allclose(boxes["b"][:, 1], boxes["plain"][:, 1], atol=1e-3)
+    with pytest.raises(ValueError, match="sat_log_prior"):
+        EpisodeBatch(loc, cache, eps, tokens.detach(), pad.clone(), SAT, view_tracks=tracks)

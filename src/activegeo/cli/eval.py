@@ -45,12 +45,12 @@ def _run(args: argparse.Namespace) -> int:
                          precision=precision)
     metrics, records = evaluate(loc, tok, ds, policy, cfg.prompt, cache=cache, batch_size=cfg.batch_size,
                                 max_episodes=cfg.max_episodes, precision=precision, pose_prior=cfg.pose_prior,
-                                epipolar=cfg.epipolar)
+                                epipolar=cfg.epipolar, view_tracks=cfg.view_tracks)
     config = without_unset({"split": cfg.split, "prompt": cfg.prompt, "localizer": cfg.localizer,
                             "data": cfg.data, "seed": cfg.seed, "batch_size": cfg.batch_size,
                             "precision": cfg.precision, "precision_resolved": precision,
                             "max_episodes": cfg.max_episodes, "pose_prior": cfg.pose_prior,
-                            "epipolar": cfg.epipolar, **desc})
+                            "epipolar": cfg.epipolar, "view_tracks": cfg.view_tracks, **desc})
     metrics = {"split": cfg.split, "prompt": cfg.prompt, **desc, **metrics,
                "seconds": round(time.time() - t0, 2)}
     path = write_results(Path(cfg.out), metrics, records, config)

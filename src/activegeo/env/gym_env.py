@@ -28,6 +28,7 @@ import torch
 from gymnasium import spaces
 
 from activegeo.env.world import load_world
+from activegeo.geometry.pose_prior import ViewTracks
 from activegeo.rollout.engine import MAX_OBSERVATIONS, STOP, EpisodeBatch, EpisodeSpec, prior_rows
 from activegeo.rollout.rewards import RewardConfig, step_rewards
 
@@ -61,12 +62,14 @@ class ActiveGeoEnv(gym.Env):
         sequential: bool = False,
         sat_log_prior: torch.Tensor | None = None,
         view_log_prior: torch.Tensor | None = None,
+        view_tracks: ViewTracks | None = None,
     ):
         if not episodes or any(e.gt_box is None for e in episodes):
             raise ValueError("the environment needs episodes with ground-truth boxes")
         self.loc, self.cache, self.prompt = localizer, cache, prompt
         # (len(episodes), Ns) and (len(episodes), M, N), each or None: see EpisodeBatch
         self.sat_log_prior, self.view_log_prior = sat_log_prior, view_log_prior
+        self.view_tracks = view_tracks  # dataset-wide, not per episode: see EpisodeBatch
         self.episodes, self.sat_px, self.max_obs = list(episodes), sat_px, max_obs
         self.reward_cfg, self.angles_deg = reward or RewardConfig(), angles_deg
         self.sequential, self._next = sequential, 0
@@ -79,19 +82,19 @@ class ActiveGeoEnv(gym.Env):
     def from_paths(cls, data: str | Path, localizer: str | Path, split: str = "train", prompt: str = "P+B+L",
                    lam: float = 0.01, lam_move: float = 0.0, delta_rho: bool = True,
                    max_episodes: int | None = None, device: str = "cpu", pose_prior: bool = False,
-                   epipolar: bool = False, **kw) -> ActiveGeoEnv:
+                   epipolar: bool = False, view_tracks: float = 0.0, **kw) -> ActiveGeoEnv:
         """Dataset root + localizer run folder -> env over the split's episodes (see
         :func:`activegeo.env.world.load_world`); ``kw`` as in ``__init__``."""
-        w = load_world(data, localizer, split, prompt, max_episodes, device, pose_prior, epipolar)
+        w = load_world(data, localizer, split, prompt, max_episodes, device, pose_prior, epipolar, view_tracks)
         return cls(w.localizer, w.cache, w.episodes, w.prompt, w.sat_px,
                    RewardConfig(lam, lam_move, delta_rho), angles_deg=w.angles_deg,
-                   sat_log_prior=w.sat_log_prior, view_log_prior=w.view_log_prior, **kw)
+                   sat_log_prior=w.sat_log_prior, view_log_prior=w.view_log_prior, view_tracks=w.view_tracks, **kw)
 
     def _start(self, index: int) -> EpisodeBatch:
         with torch.no_grad():
             tokens, pad = self.loc.encode_prompt(self.prompt.take(torch.tensor([index])))
         return EpisodeBatch(self.loc, self.cache, [self.episodes[index]], tokens, pad, self.sat_px, self.max_obs,
-                            **prior_rows([index], self.sat_log_prior, self.view_log_prior))
+                            view_tracks=self.view_tracks, **prior_rows([index], self.sat_log_prior, self.view_log_prior))
 
     def _obs(self) -> dict[str, np.ndarray]:
         return {

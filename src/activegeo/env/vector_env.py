@@ -25,6 +25,7 @@ from gymnasium.vector.utils import batch_space
 
 from activegeo.env.gym_env import observation_space
 from activegeo.env.world import load_world
+from activegeo.geometry.pose_prior import ViewTracks
 from activegeo.rollout.engine import MAX_OBSERVATIONS, STOP, EpisodeBatch, EpisodeSpec, prior_rows
 from activegeo.rollout.rewards import RewardConfig, continue_reward
 
@@ -53,6 +54,7 @@ class ActiveGeoVectorEnv(VectorEnv):
         sequential: bool = False,
         sat_log_prior: torch.Tensor | None = None,
         view_log_prior: torch.Tensor | None = None,
+        view_tracks: ViewTracks | None = None,
     ):
         if not episodes or any(e.gt_box is None for e in episodes):
             raise ValueError("the environment needs episodes with ground-truth boxes")
@@ -61,6 +63,7 @@ class ActiveGeoVectorEnv(VectorEnv):
         self.loc, self.cache, self.prompt = localizer, cache, prompt
         # (len(episodes), Ns) and (len(episodes), M, N), each or None: see EpisodeBatch
         self.sat_log_prior, self.view_log_prior = sat_log_prior, view_log_prior
+        self.view_tracks = view_tracks  # dataset-wide, not per episode: see EpisodeBatch
         self.episodes, self.sat_px, self.max_obs = list(episodes), sat_px, max_obs
         self.reward_cfg, self.angles_deg = reward or RewardConfig(), angles_deg
         if self.reward_cfg.lam_move and angles_deg is None:
@@ -80,12 +83,12 @@ class ActiveGeoVectorEnv(VectorEnv):
     def from_paths(cls, data: str | Path, localizer: str | Path, num_envs: int = 8, split: str = "train",
                    prompt: str = "P+B+L", lam: float = 0.01, lam_move: float = 0.0, delta_rho: bool = True,
                    max_episodes: int | None = None, device: str = "cpu", pose_prior: bool = False,
-                   epipolar: bool = False, **kw) -> ActiveGeoVectorEnv:
+                   epipolar: bool = False, view_tracks: float = 0.0, **kw) -> ActiveGeoVectorEnv:
         """Dataset root + localizer run folder -> vector env (see :func:`activegeo.env.world.load_world`)."""
-        w = load_world(data, localizer, split, prompt, max_episodes, device, pose_prior, epipolar)
+        w = load_world(data, localizer, split, prompt, max_episodes, device, pose_prior, epipolar, view_tracks)
         return cls(w.localizer, w.cache, w.episodes, w.prompt, w.sat_px, num_envs,
                    RewardConfig(lam, lam_move, delta_rho), angles_deg=w.angles_deg,
-                   sat_log_prior=w.sat_log_prior, view_log_prior=w.view_log_prior, **kw)
+                   sat_log_prior=w.sat_log_prior, view_log_prior=w.view_log_prior, view_tracks=w.view_tracks, **kw)
 
     # --- episodes ---------------------------------------------------------------------------
     def _draw(self, envs: np.ndarray) -> np.ndarray:
@@ -108,7 +111,7 @@ class ActiveGeoVectorEnv(VectorEnv):
         index = self._draw(np.arange(self.num_envs))
         tokens, pad = self._prompt(index)
         return EpisodeBatch(self.loc, self.cache, [self.episodes[i] for i in index], tokens, pad,
-                            self.sat_px, self.max_obs, **self._prior(index))
+                            self.sat_px, self.max_obs, view_tracks=self.view_tracks, **self._prior(index))
 
     # --- observations -----------------------------------------------------------------------
     def action_masks(self) -> np.ndarray:

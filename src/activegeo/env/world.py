@@ -16,6 +16,7 @@ import torch
 
 from activegeo.data.dataset import GeoDataset
 from activegeo.eval.run import episode_specs, prompt_batch, prompt_priors, subsample
+from activegeo.geometry.pose_prior import ViewTracks
 from activegeo.models.checkpoint import load_trained_localizer
 from activegeo.models.feature_cache import FeatureCache
 from activegeo.models.prompt_encoder import PromptBatch, parse_prompt_spec
@@ -40,15 +41,19 @@ class World:
     """(len(episodes), Ns) each prompt's pose prior (``pose_prior=True``), or None."""
     view_log_prior: torch.Tensor | None = None
     """(len(episodes), M, N) each prompt's epipolar bands (``epipolar=True``), or None."""
+    view_tracks: ViewTracks | None = None
+    """Every view's cell tracks and their weight (``view_tracks`` > 0), or None."""
 
 
 def load_world(data: str | Path, localizer: str | Path, split: str = "train", prompt: str = "P+B+L",
                max_episodes: int | None = None, device: str = "cpu", pose_prior: bool = False,
-               epipolar: bool = False) -> World:
+               epipolar: bool = False, view_tracks: float = 0.0) -> World:
     """Dataset root + localizer run folder -> :class:`World`; UserError on bad input.
     ``pose_prior``: every episode adds its prompt's pose prior (as ``activegeo eval
     --pose-prior`` and the demo's policies do); ``epipolar`` (with it): each later view's
-    re-id match adds the prompt's epipolar band (``activegeo eval --epipolar``)."""
+    re-id match adds the prompt's epipolar band (``activegeo eval --epipolar``); ``view_tracks``
+    > 0 (with it): that match's ground tracks join the satellite prior at that weight
+    (``--view-tracks``)."""
     parse_prompt_spec(prompt)
     loc, tok, _ = load_trained_localizer(localizer, device=device)
     ds = GeoDataset(data, split)
@@ -57,6 +62,6 @@ def load_world(data: str | Path, localizer: str | Path, split: str = "train", pr
         raise UserError(f"split '{split}' has no episodes", Path(data) / split / "episodes.jsonl")
     angles = ds.grid.angle_between_deg() if ds.grid is not None else None
     batch = prompt_batch(ds, episodes, tok, prompt)
-    priors = prompt_priors(ds, loc, episodes, batch, pose_prior, epipolar)
+    priors = prompt_priors(ds, loc, episodes, batch, pose_prior, epipolar, view_tracks)
     return World(loc, FeatureCache(loc, ds, device), episode_specs(ds, episodes), batch,
                  int(ds.load_satellite(episodes[0].scene).shape[1]), angles, **priors)

@@ -63,6 +63,9 @@ class EvalConfig:
     epipolar: bool = False
     """With the pose prior, also search each later view along the prompt's epipolar band
     (ours: the prompt's ray seen from that view, ``PosePrior.view_log_prior``)."""
+    view_tracks: float = 0.0
+    """With the pose prior, each later view's re-id match adds its cells' ground tracks to the
+    satellite prior at this weight (ours, ``PosePrior.view_tracks``; 0 = off)."""
 
 
 ZEROSHOT_PROMPTS = ("P", "B", "P+B")
@@ -101,7 +104,8 @@ def miou_by_step(records: Sequence[EpisodeRecord], max_steps: int = 7) -> list[f
 def evaluate(loc, tokenizer, ds: GeoDataset, policy, prompt: str = "P+B+L",
              cache: FeatureCache | None = None, batch_size: int = 256,
              max_episodes: int | None = None, episodes: Sequence[Episode] | None = None,
-             precision: str = "auto", pose_prior: bool = False, epipolar: bool = False):
+             precision: str = "auto", pose_prior: bool = False, epipolar: bool = False,
+             view_tracks: float = 0.0):
     """Run ``policy`` on the episodes of ``ds`` -> (metrics dict, records); each record holds
     its ``target``, ``gt_box`` (xyxy satellite pixels) and the ``prompt`` parts it used.
 
@@ -115,7 +119,8 @@ def evaluate(loc, tokenizer, ds: GeoDataset, policy, prompt: str = "P+B+L",
     decode adds the prompt's :class:`~activegeo.geometry.pose_prior.PosePrior` (its point, else
     its box centre, in the initial view); UserError when the dataset records no camera poses.
     ``epipolar`` (with ``pose_prior``): every later view's re-id match adds the prompt's
-    epipolar band in that view.
+    epipolar band in that view; ``view_tracks`` > 0 (with ``pose_prior``): that match's ground
+    tracks join the satellite prior at that weight.
     """
     parse_prompt_spec(prompt)
     device = next(loc.parameters()).device
@@ -126,7 +131,7 @@ def evaluate(loc, tokenizer, ds: GeoDataset, policy, prompt: str = "P+B+L",
     specs = episode_specs(ds, eps)
     batch = prompt_batch(ds, eps, tokenizer, prompt)
     sat_px = int(ds.load_satellite(eps[0].scene).shape[1])
-    priors = prompt_priors(ds, loc, eps, batch, pose_prior, epipolar)
+    priors = prompt_priors(ds, loc, eps, batch, pose_prior, epipolar, view_tracks)
     with torch.no_grad():
         records = run_episodes(loc, cache, specs, batch, policy, sat_px, batch_size=batch_size,
                                precision=precision, **priors)
@@ -147,20 +152,24 @@ def evaluate(loc, tokenizer, ds: GeoDataset, policy, prompt: str = "P+B+L",
 
 
 def prompt_priors(ds: GeoDataset, loc, episodes: Sequence[Episode], prompt: PromptBatch,
-                  pose_prior: bool, epipolar: bool = False) -> dict[str, torch.Tensor | None]:
+                  pose_prior: bool, epipolar: bool = False, view_tracks: float = 0.0) -> dict:
     """The engine's prior arguments from each prompt's place in its initial view and that view's
     camera pose: with ``pose_prior``, ``sat_log_prior`` (len(episodes), Ns) over the localizer's
-    satellite cells, and with ``epipolar`` too, ``view_log_prior`` (len(episodes), M, N) over
-    every view's cells; None where off.  UserError for ``epipolar`` alone (the band is the pose
-    prior's ray) or a dataset without camera poses."""
+    satellite cells, with ``epipolar`` too, ``view_log_prior`` (len(episodes), M, N) over every
+    view's cells, and with ``view_tracks`` > 0, ``view_tracks`` (a
+    :class:`~activegeo.geometry.pose_prior.ViewTracks` of that weight); None where off.
+    UserError for ``epipolar`` or ``view_tracks`` without ``pose_prior`` (both are the pose
+    prior's geometry) or a dataset without camera poses."""
     if not pose_prior:
-        if epipolar:
-            raise UserError("the epipolar band needs the pose prior (--pose-prior)")
-        return {"sat_log_prior": None, "view_log_prior": None}
+        for name, on in (("the epipolar band", epipolar), ("view tracks", view_tracks)):
+            if on:
+                raise UserError(f"{name} needs the pose prior (--pose-prior)")
+        return {"sat_log_prior": None, "view_log_prior": None, "view_tracks": None}
     prior = pose_prior_for(ds, loc.sat_grid)
     views, where = torch.tensor([e.initial_view for e in episodes]), prompt.location()
     bands = prior.view_log_prior(views, where, loc.view_grid) if epipolar else None
-    return {"sat_log_prior": prior.log_prior(views, where), "view_log_prior": bands}
+    tracks = prior.view_tracks(loc.view_grid, view_tracks) if view_tracks else None
+    return {"sat_log_prior": prior.log_prior(views, where), "view_log_prior": bands, "view_tracks": tracks}
 
 
 def write_results(out: str | Path, metrics: dict, records: Sequence[EpisodeRecord], config: dict) -> Path:

@@ -15,6 +15,12 @@ The same ray seen from another camera is the prompt's *epipolar band*:
 (``band_sigma`` image widths), so re-identifying the target in the later view only has to
 choose among the cells the first view allows.
 
+The same geometry turns a later view's re-identification into evidence on the satellite
+(*view tracks*, :class:`ViewTracks`): each cell of that view back-projects to its own ground
+track (:meth:`PosePrior.cell_tracks`), and the view's re-id match, restricted to the band,
+mixes those tracks into a log-prior that joins the first view's: a second view from another
+azimuth says where on the first track the target is.
+
 ``pose_noise_deg`` (0 = the exact poses) turns the known poses into a drone's measured ones:
 each ray is turned by a yaw and a pitch error ~ N(0, ``pose_noise_deg``) drawn from a hash of
 (viewpoint id, pixel), so the same pixel of the same view always gets the same error and
@@ -27,6 +33,7 @@ the scene centre; the satellite is a north-up square of side ``extent_m`` centre
 
 from __future__ import annotations
 
+import functools
 import math
 import zlib
 from dataclasses import dataclass
@@ -36,6 +43,10 @@ import torch
 
 from activegeo.geometry.viewpoints import ViewpointGrid
 from activegeo.utils.errors import UserError
+
+VIEW_TRACKS_WEIGHT = 0.25
+"""The view tracks' weight of the demo, ``reproduce`` and :class:`~activegeo.agent.Agent`: on
+seed 0's val episodes 0.15-0.25 gain the most, 0.35 and more lose to wrong matches (README)."""
 
 
 @dataclass(frozen=True)
@@ -54,6 +65,9 @@ class PosePrior:
     band_sigma: float = 0.05
     """Epipolar band width in image widths: the later view's target point is off the first
     view's ray by up to half the object (2.5-7.5 m, 0.02-0.07 widths at 110 m)."""
+    track_band_sigma: float = 0.02
+    """The band's width for the view tracks' match (:class:`ViewTracks`), image widths: chosen
+    on val among 0.01-0.03 (README)."""
     pose_noise_deg: float = 0.0
     """Standard deviation of each ray's yaw and pitch error, degrees (0 = exact poses)."""
 
@@ -149,6 +163,55 @@ class PosePrior:
             band = np.where(ahead[..., None], -d2 / (2 * self.band_sigma**2), 0.0)
             out[lo + np.flatnonzero(ok)] = torch.from_numpy(band).float()
         return out
+
+
+    def cell_tracks(self, cell_grid: tuple[int, int]) -> torch.Tensor:
+        """(M, gh * gw, Ns) float32: over the satellite cells, the probabilities of the track of
+        every cell centre (row-major, ``cell_grid`` = (gh, gw)) of every view 1..M; a cell
+        centre at or above the horizon is uniform.  Computed once per prior and grid (~0.5 s
+        for 54 views of 8 x 8 cells); callers only read it."""
+        return _cell_tracks(self, tuple(cell_grid))
+
+    def view_tracks(self, cell_grid: tuple[int, int], weight: float) -> ViewTracks:
+        """The :class:`ViewTracks` of this grid's views at ``weight``, their match restricted
+        by the band at ``track_band_sigma``."""
+        return ViewTracks(self.cell_tracks(cell_grid), weight, (self.band_sigma / self.track_band_sigma) ** 2)
+
+
+@dataclass(frozen=True)
+class ViewTracks:
+    """A later view's re-identification as a log-prior over satellite cells (ours).
+
+    ``cells`` (M, N, Ns): probabilities of every view cell's ground track
+    (:meth:`PosePrior.cell_tracks`).  Reading view v with re-id match logits over its N cells
+    and the prompt's band there (:meth:`PosePrior.view_log_prior`), the view adds
+    ``weight * log(sum_c softmax(logits + band_scale * band)_c * cells[v, c])`` to the
+    satellite prior of every later decode.  ``band_scale`` sharpens the band for this match
+    (``(band_sigma / track_band_sigma)**2``): the matched cell's track must cross the first
+    track where the ray is, while Attn_mv keeps the wider band.  ``weight`` < 1 because a wrong
+    match is a confident wrong crossing (:data:`VIEW_TRACKS_WEIGHT`, chosen on val)."""
+
+    cells: torch.Tensor
+    weight: float
+    band_scale: float = 1.0
+
+    def log_prior(self, view_ids: torch.Tensor, match_logits: torch.Tensor,
+                  band: torch.Tensor | None = None) -> torch.Tensor:
+        """(R,) 1-based view ids, (R, N) re-id logits over their cells, (R, N) their band
+        log-weights or None -> (R, Ns) float32 weighted log-mixtures (floored at -1e4)."""
+        logits = match_logits.float() if band is None else match_logits.float() + self.band_scale * band.float()
+        cells = self.cells.to(logits.device)[view_ids.to(logits.device) - 1]  # (R, N, Ns)
+        mix = (torch.softmax(logits, -1)[:, None, :] @ cells)[:, 0]
+        return self.weight * torch.log(mix / mix.sum(1, keepdim=True)).clamp_min(-1e4)
+
+
+@functools.lru_cache(maxsize=8)
+def _cell_tracks(prior: PosePrior, cell_grid: tuple[int, int]) -> torch.Tensor:
+    centres = torch.from_numpy(unit_cell_centres(cell_grid))
+    m, n = prior.grid.num_views, len(centres)
+    views = torch.arange(1, m + 1).repeat_interleave(n)
+    logp = prior.log_prior(views, centres.repeat(m, 1)).reshape(m, n, -1)
+    return torch.softmax(logp, -1)  # an all-zeros (sky) row becomes uniform
 
 
 def unit_cell_centres(grid: tuple[int, int]) -> np.ndarray:

@@ -175,6 +175,14 @@ class Localizer(nn.Module):
             q = self._with_slot(q, target)
         return (q, logits) if need_grounding else q
 
+    def reid_logits(self, q, prompt_pad, view_tokens) -> torch.Tensor | None:
+        """The target slot of Q (B, P + 1, d) matched against a view's cells (B, N, d + e) ->
+        re-id logits (B, N) float32, the match ``update_query`` reads that view with (before
+        its band); None for a localizer without re-identification."""
+        emb = self._split(view_tokens)[1]
+        target = self._slot(q, prompt_pad)[1]
+        return None if emb is None else self._match(emb, target)
+
     def update_query(self, q, prompt_pad, view_tokens, need_weights: bool = False, view_log_prior=None):
         """Attn_mv (Attn_init in the reuse ablation): Q_{t-1} + view (B, N, d [+ e]) -> Q_t.
 

@@ -27,6 +27,7 @@ from collections.abc import Sequence
 import torch
 
 from activegeo.geometry import boxes as bx
+from activegeo.geometry.pose_prior import ViewTracks
 from activegeo.models.blocks import top_box
 from activegeo.rollout.records import (
     MAX_OBSERVATIONS,
@@ -56,7 +57,10 @@ class EpisodeBatch:
     of the prompt), added to every decode of the row's map (``Localizer.decode``).
     ``view_log_prior`` (B, M, N): log-weights over the cells of each of the M views (the
     prompt's epipolar bands, ``PosePrior.view_log_prior``), added to the re-id match of every
-    later view the row reads (``Localizer.update_query``).
+    later view the row reads (``Localizer.update_query``).  ``view_tracks``
+    (:class:`~activegeo.geometry.pose_prior.ViewTracks`, with ``sat_log_prior``): every later
+    view the row reads adds its re-id match's ground tracks to the row's satellite prior, for
+    that decode and every one after (ours).
     """
 
     def __init__(
@@ -72,8 +76,12 @@ class EpisodeBatch:
         precision: str = "fp32",
         sat_log_prior: torch.Tensor | None = None,
         view_log_prior: torch.Tensor | None = None,
+        view_tracks: ViewTracks | None = None,
     ):
+        if view_tracks is not None and sat_log_prior is None:
+            raise ValueError("view tracks join the satellite prior: they need a sat_log_prior")
         self.loc, self.cache = localizer, cache
+        self.tracks = view_tracks
         self.precision = precision
         self.episodes = list(episodes)
         self.sat_px = sat_px
@@ -191,11 +199,19 @@ class EpisodeBatch:
         baselines' decoders take no prior)."""
         return {} if self.prior is None else {"sat_log_prior": self.prior[rows]}
 
-    def _read_view(self, rows: torch.Tensor, view_ids: torch.Tensor) -> torch.Tensor:
-        """Q of ``rows`` (R,) after reading views ``view_ids`` (R,), with the rows' bands if any."""
+    def _read_view(self, rows: torch.Tensor, view_ids: torch.Tensor) -> tuple[torch.Tensor, dict]:
+        """Reading views ``view_ids`` (R,) in ``rows`` (R,) -> (their Q after it, ``decode``'s
+        prior argument after it): the rows' bands join the re-id match if any, and with view
+        tracks the view's match, from the target slot before it, joins the satellite prior."""
+        tokens = self._view_tokens(rows, view_ids)
+        band = None if self.band is None else self.band[rows, view_ids - 1]
+        prior = self._prior(rows)
+        if self.tracks is not None and (logits := self.loc.reid_logits(self.Q[rows], self.pad[rows], tokens)) is not None:
+            prior = {"sat_log_prior": prior["sat_log_prior"] + self.tracks.log_prior(view_ids, logits, band)}
         # without bands the call is the plain one (localizers without the argument still work)
-        band = {} if self.band is None else {"view_log_prior": self.band[rows, view_ids - 1]}
-        return self.loc.update_query(self.Q[rows], self.pad[rows], self._view_tokens(rows, view_ids), **band)
+        q = self.loc.update_query(self.Q[rows], self.pad[rows], tokens,
+                                  **({} if band is None else {"view_log_prior": band}))
+        return q, prior
 
     def _boxes_px(self, out: dict) -> tuple[torch.Tensor, torch.Tensor]:
         box, score = top_box(out)
@@ -243,8 +259,8 @@ class EpisodeBatch:
                     r = rows[p[:, 0]]
                     v = candidates[p[:, 0], p[:, 1]]
                     with self._amp():
-                        q = self._read_view(r, v)
-                        out = to_fp32(self.loc.decode(q, self.pad[r], self.sat[s : s + 1], **self._prior(r)))
+                        q, prior = self._read_view(r, v)
+                        out = to_fp32(self.loc.decode(q, self.pad[r], self.sat[s : s + 1], **prior))
                     xyxy, _ = self._boxes_px(out)
                     result[p[:, 0], p[:, 1]] = bx.iou(xyxy, self.gt[r])
         return result
@@ -256,8 +272,10 @@ class EpisodeBatch:
             return
         with torch.no_grad():
             with self._amp():
-                q = self._read_view(rows, view_ids)
+                q, prior = self._read_view(rows, view_ids)
             self.Q[rows] = q.float()
+            if self.prior is not None:
+                self.prior[rows] = prior["sat_log_prior"].float()
             self._decode(rows, view_ids)
 
     def settle(self) -> torch.Tensor:
@@ -361,19 +379,21 @@ def run_episodes(
     precision: str = "fp32",
     sat_log_prior: torch.Tensor | None = None,
     view_log_prior: torch.Tensor | None = None,
+    view_tracks: ViewTracks | None = None,
 ) -> list[EpisodeRecord]:
     """Run ``episodes`` (with ``prompt``, a PromptBatch with one row per episode; rows are
     taken with ``prompt.take``) to the end,
     ``batch_size`` at a time (1 = one episode at a time), and return their records in order.
     ``precision`` (resolved: fp32, bf16, fp16) is the localizer's forward precision;
-    ``sat_log_prior`` (len(episodes), Ns), ``view_log_prior`` (len(episodes), M, N) or None:
-    see :class:`EpisodeBatch`."""
+    ``sat_log_prior`` (len(episodes), Ns), ``view_log_prior`` (len(episodes), M, N) or None,
+    ``view_tracks``: see :class:`EpisodeBatch`."""
     records: list[EpisodeRecord] = []
     for lo in range(0, len(episodes), batch_size):
         idx = list(range(lo, min(lo + batch_size, len(episodes))))
         with torch.no_grad(), autocast(precision, next(localizer.parameters()).device):
             tokens, pad = localizer.encode_prompt(prompt.take(torch.as_tensor(idx)))
         batch = EpisodeBatch(localizer, cache, [episodes[i] for i in idx], tokens.float(), pad, sat_px,
-                             max_obs, precision=precision, **prior_rows(idx, sat_log_prior, view_log_prior))
+                             max_obs, precision=precision, view_tracks=view_tracks,
+                             **prior_rows(idx, sat_log_prior, view_log_prior))
         records.extend(batch.run(policy))
     return records

@@ -120,6 +120,9 @@ class GRPOConfig:
     epipolar: bool = False
     """With the pose prior, also search each later view along the prompt's epipolar band
     (ours: the prompt's ray seen from that view, ``PosePrior.view_log_prior``)."""
+    view_tracks: float = 0.0
+    """With the pose prior, each later view's re-id match adds its cells' ground tracks to the
+    satellite prior at this weight (ours, ``PosePrior.view_tracks``; 0 = off)."""
     resume: bool = False
 
 
@@ -262,7 +265,7 @@ def train_grpo(cfg: GRPOConfig, ctx: DistContext | None = None, progress: bool =
     policy.load_state_dict(ref.state_dict())
     train = GeoDataset(cfg.data, "train")
     eset = episode_set(train, tok, select_episodes(train, cfg.max_episodes, cfg.seed), cfg.prompt, cfg.seed)
-    eset = eset.with_priors(train, loc, cfg.pose_prior, cfg.epipolar)
+    eset = eset.with_priors(train, loc, cfg.pose_prior, cfg.epipolar, cfg.view_tracks)
     iters_per_epoch = len(eset.specs) // (cfg.episodes_per_batch * ctx.world_size)
     if iters_per_epoch == 0:
         raise UserError(f"{len(eset.specs)} train episodes give no rollout batch of "
@@ -288,7 +291,7 @@ def train_grpo(cfg: GRPOConfig, ctx: DistContext | None = None, progress: bool =
         history, sft_val = extra["history"], extra["sft_val"]
     else:
         sft_val = closed_loop(loc, tok, val, val_eps, ref, cfg.val_prompt, val_cache, ctx, cfg.eval_batch,
-                              precision, cfg.pose_prior, cfg.epipolar)
+                              precision, cfg.pose_prior, cfg.epipolar, cfg.view_tracks)
     if ctx.is_main:
         run.mkdir(parents=True, exist_ok=True)
         save_run(run, cfg, key, world_size=ctx.world_size, sft_val=sft_val, policy=policy.cfg,
@@ -310,7 +313,7 @@ def train_grpo(cfg: GRPOConfig, ctx: DistContext | None = None, progress: bool =
                             views=f"{scalars['charts/avg_views']:.2f}")
             if (it + 1) % cfg.val_every == 0 or it + 1 == total:
                 metrics = closed_loop(loc, tok, val, val_eps, policy, cfg.val_prompt, val_cache, ctx,
-                                      cfg.eval_batch, precision, cfg.pose_prior, cfg.epipolar)
+                                      cfg.eval_batch, precision, cfg.pose_prior, cfg.epipolar, cfg.view_tracks)
                 history.append({"step": it + 1, **metrics})
                 scalars |= {"val/miou": metrics["miou"], "val/avg_views": metrics["avg_views"],
                             "val/acc50": metrics["acc50"]}

@@ -41,6 +41,7 @@ from tqdm import tqdm
 
 from activegeo.data.dataset import Episode, GeoDataset
 from activegeo.eval.metrics import summarize
+from activegeo.geometry.pose_prior import ViewTracks
 from activegeo.models.checkpoint import load_trained_localizer, model_dir
 from activegeo.models.feature_cache import FeatureCache
 from activegeo.models.prompt_encoder import PromptBatch, make_prompt_batch, parse_prompt_spec
@@ -98,6 +99,9 @@ class OracleConfig:
     epipolar: bool = False
     """With the pose prior, also search each later view along the prompt's epipolar band
     (ours: the prompt's ray seen from that view, ``PosePrior.view_log_prior``)."""
+    view_tracks: float = 0.0
+    """With the pose prior, each later view's re-id match adds its cells' ground tracks to the
+    satellite prior at this weight (ours, ``PosePrior.view_tracks``; 0 = off)."""
 
 
 # the demo's episode bound keeps the policy stages within the demo's ~8 minutes for them
@@ -127,17 +131,22 @@ class EpisodeSet:
     """(len(specs), Ns) each prompt's pose prior (``with_priors``), or None."""
     view_log_prior: torch.Tensor | None = None
     """(len(specs), M, N) each prompt's epipolar bands (``with_priors``), or None."""
+    view_tracks: ViewTracks | None = None
+    """Every view's cell tracks and their weight (``with_priors``), or None."""
 
-    def with_priors(self, ds: GeoDataset, loc, pose_prior: bool, epipolar: bool = False) -> EpisodeSet:
+    def with_priors(self, ds: GeoDataset, loc, pose_prior: bool, epipolar: bool = False,
+                    view_tracks: float = 0.0) -> EpisodeSet:
         """The same episodes with each prompt's pose prior over ``loc``'s satellite cells (and,
-        with ``epipolar``, its bands over the views' cells), as ``eval.run.prompt_priors``."""
+        with ``epipolar``, its bands over the views' cells; with ``view_tracks``, the views'
+        tracks), as ``eval.run.prompt_priors``."""
         from activegeo.eval.run import prompt_priors
 
-        return dataclasses.replace(self, **prompt_priors(ds, loc, self.episodes, self.prompt, pose_prior, epipolar))
+        return dataclasses.replace(self, **prompt_priors(ds, loc, self.episodes, self.prompt, pose_prior, epipolar,
+                                                         view_tracks))
 
-    def prior_rows(self, rows) -> dict[str, torch.Tensor | None]:
+    def prior_rows(self, rows) -> dict:
         """The engine's prior arguments for episodes ``rows`` (a list or tensor of indices)."""
-        return prior_rows(rows, self.sat_log_prior, self.view_log_prior)
+        return {**prior_rows(rows, self.sat_log_prior, self.view_log_prior), "view_tracks": self.view_tracks}
 
 
 def select_episodes(ds: GeoDataset, max_episodes: int | None, seed: int) -> list[Episode]:
@@ -285,7 +294,7 @@ def run_oracle(cfg: OracleConfig, ctx: DistContext | None = None, progress: bool
     loc, tok, _ = load_trained_localizer(cfg.localizer, device=ctx.device)
     ds = GeoDataset(cfg.data, cfg.split)
     eset = episode_set(ds, tok, select_episodes(ds, cfg.max_episodes, cfg.seed), cfg.prompt, cfg.seed)
-    eset = eset.with_priors(ds, loc, cfg.pose_prior, cfg.epipolar)
+    eset = eset.with_priors(ds, loc, cfg.pose_prior, cfg.epipolar, cfg.view_tracks)
     precision = resolved["precision_resolved"]
     if ctx.is_main:
         out.mkdir(parents=True, exist_ok=True)

@@ -107,6 +107,9 @@ class SFTConfig:
     epipolar: bool = False
     """With the pose prior, also search each later view along the prompt's epipolar band
     (ours: the prompt's ray seen from that view, ``PosePrior.view_log_prior``)."""
+    view_tracks: float = 0.0
+    """With the pose prior, each later view's re-id match adds its cells' ground tracks to the
+    satellite prior at this weight (ours, ``PosePrior.view_tracks``; 0 = off)."""
     resume: bool = False
 
 
@@ -128,7 +131,7 @@ def preset(name: str) -> SFTConfig:
 # --- shared with GRPO --------------------------------------------------------------------
 def closed_loop(loc, tok, ds: GeoDataset, episodes: list[Episode], policy: ActionPolicy, prompt: str,
                 cache: FeatureCache, ctx: DistContext, batch_size: int = 256, precision: str = "fp32",
-                pose_prior: bool = False, epipolar: bool = False) -> dict:
+                pose_prior: bool = False, epipolar: bool = False, view_tracks: float = 0.0) -> dict:
     """Greedy ``policy`` through :func:`activegeo.eval.run.evaluate` on ``episodes`` ->
     ``{episodes, miou, acc25, acc50, avg_views}``; under torchrun each rank runs every
     world_size-th episode and the sums are all-reduced."""
@@ -140,7 +143,7 @@ def closed_loop(loc, tok, ds: GeoDataset, episodes: list[Episode], policy: Actio
         policy.eval()
         metrics, _ = evaluate(loc, tok, ds, LearnedPolicy(policy, greedy=True), prompt, cache, batch_size,
                               episodes=mine, precision=precision, pose_prior=pose_prior,
-                              epipolar=epipolar)
+                              epipolar=epipolar, view_tracks=view_tracks)
         policy.train(was_training)
         n = metrics["episodes"]
         sums = torch.tensor([metrics[k] * n for k in keys] + [n], dtype=torch.float64)
@@ -250,7 +253,7 @@ def train_sft(cfg: SFTConfig, ctx: DistContext | None = None, progress: bool = T
                 sums += torch.tensor([float(loss.detach()), terms["bce"], terms["ce"]], dtype=torch.float64)
             sums = ctx.all_reduce_mean(sums / steps_per_epoch)
             metrics = closed_loop(loc, tok, val, val_eps, policy, cfg.val_prompt, cache, ctx, cfg.eval_batch,
-                                  precision, cfg.pose_prior, cfg.epipolar)
+                                  precision, cfg.pose_prior, cfg.epipolar, cfg.view_tracks)
             history.append({"step": epoch + 1, **metrics})
             logger.log(epoch + 1, {"losses/loss": sums[0], "losses/stop_bce": sums[1], "losses/view_ce": sums[2],
                                    "val/miou": metrics["miou"], "val/avg_views": metrics["avg_views"],
