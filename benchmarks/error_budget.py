@@ -6,8 +6,10 @@
 The same episodes through the multi-view localizer, views 2-4 those of the fixed-k baselines:
 - ``1 view``: Q_1 decoded, no prior; ``1 view + pose prior``: with the prompt's pose prior
   (what ``activegeo eval --pose-prior`` adds);
-- ``k views + prior + band``: Attn_mv reads views 2..k with the prompt's epipolar band
-  (``--epipolar``), decoded with the pose prior: what the demo's fixed-k rows do;
+- ``k views + prior + band + tracks``: Attn_mv reads views 2..k with the prompt's epipolar
+  band (``--epipolar``), decoded with the pose prior and each read view's tracks
+  (``--view-tracks``, weight ``--view-tracks``; 0 leaves them out): what the demo's fixed-k
+  rows do;
 - ``1 view + GT cell``: the prior replaced by the target's own satellite cell (all others
   ruled out): the box the decoder draws once the cell is known.
 
@@ -30,7 +32,7 @@ from bench_localizer import episode_probe_parser, open_episode_probe
 from activegeo.data.samples import satellite_target
 from activegeo.eval.metrics import paired_difference
 from activegeo.geometry import boxes as bx
-from activegeo.geometry.pose_prior import pose_prior_for
+from activegeo.geometry.pose_prior import VIEW_TRACKS_WEIGHT, pose_prior_for
 from activegeo.models.blocks import top_box
 from activegeo.models.losses import centre_cell
 from activegeo.models.prompt_encoder import make_prompt_batch
@@ -53,7 +55,7 @@ def box_columns(box: torch.Tensor, gt: torch.Tensor, sat_px: int) -> dict[str, n
 
 
 @torch.no_grad()
-def chunk_rows(loc, tok, ds, cache, prior, eps, prompt, precision) -> dict[str, dict[str, np.ndarray]]:
+def chunk_rows(loc, tok, ds, cache, prior, tracks, eps, prompt, precision) -> dict[str, dict[str, np.ndarray]]:
     px, sat_px = loc.config["uav_px"], loc.config["sat_px"]
     feats = cache.get_many([e.scene for e in eps])
     later = [FixedKPolicy(4).view_order(e, f.available.numpy())[:3] for e, f in zip(eps, feats, strict=True)]
@@ -75,28 +77,36 @@ def chunk_rows(loc, tok, ds, cache, prior, eps, prompt, precision) -> dict[str, 
         for step in range(3):
             ids = torch.tensor([o[step] for o in later])
             views = torch.stack([f.views[v - 1] for v, f in zip(ids.tolist(), feats, strict=True)])
-            q = loc.update_query(q, pad, views, view_log_prior=bands[torch.arange(len(eps)), ids - 1])
-            out[f"{step + 2} views + prior + band"] = top_box(loc.decode(q, pad, sat, sat_log_prior=first))[0]
+            band = bands[torch.arange(len(eps)), ids - 1]
+            if tracks.weight:  # the read view's match, from the slot before it, as in the engine
+                first = first + tracks.log_prior(ids, loc.reid_logits(q, pad, views), band)
+            q = loc.update_query(q, pad, views, view_log_prior=band)
+            out[f"{step + 2} views"] = top_box(loc.decode(q, pad, sat, sat_log_prior=first))[0]
     return {k: box_columns(v.float(), gt, sat_px) for k, v in out.items()}
 
 
 def main() -> None:
-    args = episode_probe_parser(__doc__.splitlines()[0], episodes=2000).parse_args()
+    ap = episode_probe_parser(__doc__.splitlines()[0], episodes=2000)
+    ap.add_argument("--view-tracks", type=float, default=VIEW_TRACKS_WEIGHT,
+                    help="weight of the read views' tracks in the k-view rows (0 = none)")
+    args = ap.parse_args()
     probe = open_episode_probe(args)
     prior = pose_prior_for(probe.ds, probe.loc.sat_grid)
-    chunks = [chunk_rows(probe.loc, probe.tok, probe.ds, probe.cache, prior, probe.episodes[lo:lo + 128],
+    tracks = prior.view_tracks(probe.loc.view_grid, args.view_tracks)
+    chunks = [chunk_rows(probe.loc, probe.tok, probe.ds, probe.cache, prior, tracks, probe.episodes[lo:lo + 128],
                          args.prompt, probe.precision) for lo in range(0, len(probe.episodes), 128)]
     rows = {k: {c: np.concatenate([ch[k][c] for ch in chunks]) for c in chunks[0][k]} for k in chunks[0]}
     print(f"{args.localizer} on {args.split} ({len(probe.episodes)} episodes, prompt {args.prompt}; "
           "later views = fixed-k's)")
-    print(f"  {'':28s}{'mIoU':>7}{'on target':>11}{'IoU | on':>10}{'GT centre':>11}{'GT size':>9}{'err px':>8}"
+    print(f"  {'':40s}{'mIoU':>7}{'on target':>11}{'IoU | on':>10}{'GT centre':>11}{'GT size':>9}{'err px':>8}"
           f"  vs prior")
     scenes = [e.scene for e in probe.episodes]
-    for name in ("1 view", "1 view + pose prior", "2 views + prior + band", "3 views + prior + band",
-                 "4 views + prior + band", "1 view + GT cell"):
+    later = " + prior + band" + (f" + tracks x {args.view_tracks:g}" if args.view_tracks else "")
+    for name in ("1 view", "1 view + pose prior", "2 views", "3 views", "4 views", "1 view + GT cell"):
         r = rows[name]
+        name = name + later if name[0] in "234" else name
         d = paired_difference(r["iou"].tolist(), rows["1 view + pose prior"]["iou"].tolist(), scenes)
-        print(f"  {name:28s}{r['iou'].mean():7.3f}{r['on'].mean():11.3f}{r['iou'][r['on']].mean():10.3f}"
+        print(f"  {name:40s}{r['iou'].mean():7.3f}{r['on'].mean():11.3f}{r['iou'][r['on']].mean():10.3f}"
               f"{r['gt_centre'].mean():11.3f}{r['gt_size'].mean():9.3f}{np.median(r['err']):8.2f}"
               f"  {d['diff']:+.3f} [{d['lo']:+.3f}, {d['hi']:+.3f}]")
     r = rows["1 view + pose prior"]

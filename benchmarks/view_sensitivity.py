@@ -1,7 +1,7 @@
 """Does the multi-view localizer use a second view? Step-1 IoU against every candidate's.
 
     python benchmarks/view_sensitivity.py --data data/demo --localizer runs/demo/runs/multiview \
-        [--split test] [--episodes 300] [--prompt P+B+L] [--pose-prior [--epipolar]]
+        [--split test] [--episodes 300] [--prompt P+B+L] [--pose-prior [--epipolar] [--view-tracks W]]
 
 For each episode the initial view is decoded, then every unseen available view is added
 in turn (the greedy oracle's lookahead, through the evaluation's engine and episode subset) and its IoU recorded.  A
@@ -49,6 +49,8 @@ def main() -> None:
     ap.add_argument("--pose-prior", action="store_true", help="every decode adds the prompt's pose prior")
     ap.add_argument("--epipolar", action="store_true",
                     help="with --pose-prior: every later view's re-id match adds the prompt's epipolar band")
+    ap.add_argument("--view-tracks", type=float, default=0.0,
+                    help="with --pose-prior: every later view's re-id match joins the satellite prior at this weight")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
 
@@ -56,7 +58,7 @@ def main() -> None:
     recorder = LookaheadRecorder()
     ds = GeoDataset(args.data, args.split)
     evaluate(loc, tok, ds, recorder, args.prompt, max_episodes=args.episodes, precision=args.precision,
-             pose_prior=args.pose_prior, epipolar=args.epipolar)
+             pose_prior=args.pose_prior, epipolar=args.epipolar, view_tracks=args.view_tracks)
     u1 = np.concatenate(recorder.first)
     cand = np.concatenate(recorder.candidates)
     gain = cand - u1[:, None]

@@ -5,6 +5,7 @@ import json
 import pytest
 
 from activegeo.cli.main import main
+from activegeo.geometry.pose_prior import VIEW_TRACKS_WEIGHT
 from activegeo.pipeline import format_table
 
 EVALS = ["test-PBL-passive", "test-PBL-fixed2", "test-PBL-random", "test-PBL-sft", "test-PBL-grpo-lam0.01",
@@ -37,7 +38,7 @@ def test_demo_writes_every_stage_metrics_and_report(demo_dir):
     assert (demo_dir / "table.md").read_text().strip() == format_table(summary["rows"])
 
 
-def test_the_demo_trains_stage_1_and_the_policies_and_evaluates_with_the_pose_prior_and_band(demo_dir):
+def test_the_demo_trains_stage_1_and_the_policies_and_evaluates_with_the_pose_prior_band_and_tracks(demo_dir):
     def cfg(path):
         return json.loads((demo_dir / path).read_text())
 
@@ -46,8 +47,10 @@ def test_the_demo_trains_stage_1_and_the_policies_and_evaluates_with_the_pose_pr
     for run in ("multiview", "oracle", "sft", "grpo-lam0.01"):
         c = cfg(f"runs/{run}/train_config.json")
         assert c["pose_prior"] and c["epipolar"], run
+        # the view tracks join the policy stages and evaluations; stage 1 trains without them
+        assert c.get("view_tracks", 0.0) == (0.0 if run == "multiview" else VIEW_TRACKS_WEIGHT), run
     c = cfg("eval/test-PBL-fixed2/eval_config.json")
-    assert c["pose_prior"] and c["epipolar"]
+    assert c["pose_prior"] and c["epipolar"] and c["view_tracks"] == VIEW_TRACKS_WEIGHT
 
 
 def test_demo_rerun_skips_every_stage(demo_dir, capsys):

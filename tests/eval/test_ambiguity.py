@@ -130,3 +130,14 @@ def test_the_pose_prior_benchmark_on_tiny_adds_band_rows_and_the_strata(tiny_dat
     assert "pose noise 2 deg, tube 6 m, band 0.05" in noisy[0]
     exact, turned = (next(line for line in text if "1 view + its pose prior" in line) for text in (lines, noisy))
     assert exact != turned  # the tube and the tracks moved
+
+
+def test_the_error_budget_and_view_sensitivity_benchmarks_run_with_view_tracks_on_tiny(tiny_dataset, tmp_path):
+    run = untrained_run(tiny_dataset, tmp_path / "loc", **DUAL_REID)
+    common = ("--data", tiny_dataset, "--localizer", run, "--split", "train", "--episodes", 20, "--threads", 1)
+    lines = run_benchmark("error_budget.py", *common).stdout.splitlines()
+    assert sum("views + prior + band + tracks x 0.25" in line for line in lines) == 3
+    plain = run_benchmark("error_budget.py", *common, "--view-tracks", 0).stdout.splitlines()
+    assert sum(line.strip().startswith("2 views + prior + band ") for line in plain) == 1
+    out = run_benchmark("view_sensitivity.py", *common, "--pose-prior", "--epipolar", "--view-tracks", 0.25).stdout
+    assert "episodes whose best view gains > 0.015" in out
