@@ -92,3 +92,22 @@ def test_envs_from_paths_with_the_epipolar_band_carry_each_prompt_s_bands(tiny_d
     vec = ActiveGeoVectorEnv.from_paths(tiny_dataset, localizer_run, num_envs=2, pose_prior=True, epipolar=True)
     vec.reset(seed=0)
     assert vec._batch.band is not None
+
+
+def test_envs_from_paths_with_view_tracks_carry_the_dataset_s_tracks(tiny_dataset, localizer_run):
+    from activegeo.env import ActiveGeoEnv
+    from activegeo.env.world import load_world
+
+    world = load_world(tiny_dataset, localizer_run, "train", "P+B+L", pose_prior=True, epipolar=True, view_tracks=0.25)
+    gh, gw = world.localizer.view_grid
+    m = world.angles_deg.shape[0]
+    assert world.view_tracks.weight == 0.25 and world.view_tracks.cells.shape[:2] == (m, gh * gw)
+    assert load_world(tiny_dataset, localizer_run, "train", "P+B+L", pose_prior=True).view_tracks is None
+    with pytest.raises(UserError, match="view tracks needs the pose prior"):
+        load_world(tiny_dataset, localizer_run, "train", "P+B+L", view_tracks=0.25)
+    env = ActiveGeoEnv.from_paths(tiny_dataset, localizer_run, pose_prior=True, view_tracks=0.25)
+    env.reset(seed=0)
+    assert env._batch.tracks is env.view_tracks and env.view_tracks.weight == 0.25
+    vec = ActiveGeoVectorEnv.from_paths(tiny_dataset, localizer_run, num_envs=2, pose_prior=True, view_tracks=0.25)
+    vec.reset(seed=0)
+    assert vec._batch.tracks is vec.view_tracks
