@@ -105,6 +105,8 @@ def test_envs_from_paths_with_view_tracks_carry_the_dataset_s_tracks(tiny_datase
     assert load_world(tiny_dataset, localizer_run, "train", "P+B+L", pose_prior=True).view_tracks is None
     with pytest.raises(UserError, match="view tracks needs the pose prior"):
         load_world(tiny_dataset, localizer_run, "train", "P+B+L", view_tracks=0.25)
+    with pytest.raises(UserError, match="weight must be a number >= 0"):
+        load_world(tiny_dataset, localizer_run, "train", "P+B+L", pose_prior=True, view_tracks=-1.0)
     env = ActiveGeoEnv.from_paths(tiny_dataset, localizer_run, pose_prior=True, view_tracks=0.25)
     env.reset(seed=0)
     assert env._batch.tracks is env.view_tracks and env.view_tracks.weight == 0.25

@@ -7,6 +7,7 @@ episodes; ``batch_size=1`` gives the one-episode-at-a-time loop that SPEC §10 c
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -160,6 +161,8 @@ def prompt_priors(ds: GeoDataset, loc, episodes: Sequence[Episode], prompt: Prom
     :class:`~activegeo.geometry.pose_prior.ViewTracks` of that weight); None where off.
     UserError for ``epipolar`` or ``view_tracks`` without ``pose_prior`` (both are the pose
     prior's geometry) or a dataset without camera poses."""
+    if not (view_tracks >= 0 and math.isfinite(view_tracks)):
+        raise UserError(f"the view tracks' weight must be a number >= 0, not {view_tracks}")
     if not pose_prior:
         for name, on in (("the epipolar band", epipolar), ("view tracks", view_tracks)):
             if on:
