@@ -200,8 +200,8 @@ class Workspace:
                               model={"architecture": architecture})
 
     def _policy_stage(self, overrides: dict) -> dict:
-        """An oracle / SFT / GRPO config's overrides, with this workspace's pose prior and
-        epipolar band unless given."""
+        """An oracle / SFT / GRPO config's overrides, with this workspace's pose prior, epipolar
+        band and view tracks unless given."""
         return {"pose_prior": self.pose_prior, "epipolar": self.epipolar, "view_tracks": self.view_tracks,
                 **overrides}
 
