@@ -54,6 +54,11 @@ def box_columns(box: torch.Tensor, gt: torch.Tensor, sat_px: int) -> dict[str, n
             "err": ((box[:, :2] - gt[:, :2]) * sat_px).norm(dim=1).numpy()}
 
 
+def later_label(k: int, tracks) -> str:
+    """The row name of k views (the read views' tracks named when they count)."""
+    return f"{k} views + prior + band" + (f" + tracks x {tracks.weight:g}" if tracks.weight else "")
+
+
 @torch.no_grad()
 def chunk_rows(loc, tok, ds, cache, prior, tracks, eps, prompt, precision) -> dict[str, dict[str, np.ndarray]]:
     px, sat_px = loc.config["uav_px"], loc.config["sat_px"]
@@ -81,7 +86,7 @@ def chunk_rows(loc, tok, ds, cache, prior, tracks, eps, prompt, precision) -> di
             if tracks.weight:  # the read view's match, from the slot before it, as in the engine
                 first = first + tracks.log_prior(ids, loc.reid_logits(q, pad, views), band)
             q = loc.update_query(q, pad, views, view_log_prior=band)
-            out[f"{step + 2} views"] = top_box(loc.decode(q, pad, sat, sat_log_prior=first))[0]
+            out[later_label(step + 2, tracks)] = top_box(loc.decode(q, pad, sat, sat_log_prior=first))[0]
     return {k: box_columns(v.float(), gt, sat_px) for k, v in out.items()}
 
 
@@ -101,10 +106,8 @@ def main() -> None:
     print(f"  {'':40s}{'mIoU':>7}{'on target':>11}{'IoU | on':>10}{'GT centre':>11}{'GT size':>9}{'err px':>8}"
           f"  vs prior")
     scenes = [e.scene for e in probe.episodes]
-    later = " + prior + band" + (f" + tracks x {args.view_tracks:g}" if args.view_tracks else "")
-    for name in ("1 view", "1 view + pose prior", "2 views", "3 views", "4 views", "1 view + GT cell"):
+    for name in ("1 view", "1 view + pose prior", *(later_label(k, tracks) for k in (2, 3, 4)), "1 view + GT cell"):
         r = rows[name]
-        name = name + later if name[0] in "234" else name
         d = paired_difference(r["iou"].tolist(), rows["1 view + pose prior"]["iou"].tolist(), scenes)
         print(f"  {name:40s}{r['iou'].mean():7.3f}{r['on'].mean():11.3f}{r['iou'][r['on']].mean():10.3f}"
               f"{r['gt_centre'].mean():11.3f}{r['gt_size'].mean():9.3f}{np.median(r['err']):8.2f}"

@@ -65,7 +65,6 @@ def chunk_rows(loc, tok, ds, cache, prior, eps, prompt, precision, unbanded, ban
         first = prior.log_prior(initial, batch.location())
         out["1 view + its pose prior"] = top_iou(loc.decode(q1, pad, sat, sat_log_prior=first), gt)
         perfect, model, banded = first.clone(), first.clone(), first.clone()
-        target = loc._slot(q1, pad)[1]  # the target's re-id embedding (None without re-id)
         bands = prior.view_log_prior(initial, batch.location(), loc.view_grid)  # (B, M, N)
         for step in range(3):
             k = step + 2
@@ -74,10 +73,10 @@ def chunk_rows(loc, tok, ds, cache, prior, eps, prompt, precision, unbanded, ban
                                 for t, v in zip(targets, ids, strict=True)]) / px
             perfect = perfect + prior.log_prior(torch.tensor(ids), own)
             out[f"{k} views + GT tracks (perfect re-id)"] = top_iou(loc.decode(q1, pad, sat, sat_log_prior=perfect), gt)
-            if target is None:
-                continue
             views = torch.stack([f.views[v - 1] for v, f in zip(ids, feats, strict=True)])
-            logits = loc._match(loc._split(views)[1], target)  # (B, N)
+            logits = loc.reid_logits(q1, pad, views)  # (B, N) from Q_1's target slot; None without re-id
+            if logits is None:
+                continue
             ids = torch.tensor(ids)
             model = model + unbanded.log_prior(ids, logits)
             out[f"{k} views + the model's re-id tracks"] = top_iou(loc.decode(q1, pad, sat, sat_log_prior=model), gt)

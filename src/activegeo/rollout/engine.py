@@ -274,7 +274,7 @@ class EpisodeBatch:
             with self._amp():
                 q, prior = self._read_view(rows, view_ids)
             self.Q[rows] = q.float()
-            if self.prior is not None:
+            if self.tracks is not None:
                 self.prior[rows] = prior["sat_log_prior"].float()
             self._decode(rows, view_ids)
 

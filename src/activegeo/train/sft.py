@@ -108,8 +108,6 @@ class SFTConfig:
     """With the pose prior, also search each later view along the prompt's epipolar band
     (ours: the prompt's ray seen from that view, ``PosePrior.view_log_prior``)."""
     view_tracks: float = 0.0
-    """With the pose prior, each later view's re-id match adds its cells' ground tracks to the
-    satellite prior at this weight (ours, ``PosePrior.view_tracks``; 0 = off)."""
     resume: bool = False
 
 

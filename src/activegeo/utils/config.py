@@ -40,6 +40,8 @@ SHARED_DOCS = {
     "val_prompt": "Prompt of the closed-loop val selection.",
     "val_max_episodes": "Bound the val episodes (whole scenes in a seeded order).",
     "eval_batch": "Episodes stepped together in the val evaluation.",
+    "view_tracks": "With the pose prior, each later view's re-id match adds its cells' ground tracks to the "
+                   "satellite prior at this weight (ours, PosePrior.view_tracks; 0 = off).",
 }
 """The help of fields that several settings dataclasses share, when the field has none."""
 """Fields that change how a run is carried out, never what it computes."""
