@@ -117,6 +117,31 @@ def test_sft_continue_weight_weighs_the_continue_decisions_in_the_bce():
         float(per.mean()))
 
 
+def test_sft_view_gain_target_regresses_every_scored_view_onto_gain_over_tau():
+    pi = _policy()
+    state, observed, available = _inputs(B=4)
+    actions = torch.tensor([0, 1, 0, 2])
+    view = pi.logits(state, observed, available)[1].detach()
+    gain = torch.full(view.shape, float("nan"))
+    selectable = torch.isfinite(view)
+    # two scored views in rows 0 and 3, none in rows 1 and 2 (their view term is absent)
+    rows_cols = [(r, int(selectable[r].nonzero()[k])) for r in (0, 3) for k in (0, 1)]
+    for (r, c), g in zip(rows_cols, (0.02, -0.01, 0.005, 0.0), strict=True):
+        gain[r, c] = g
+    loss, parts = sft_loss(pi, state, observed, available, actions, view_gain=gain, view_tau=0.01)
+    expected = sum((float(view[r, c]) - g / 0.01) ** 2 for (r, c), g in
+                   zip(rows_cols, (0.02, -0.01, 0.005, 0.0), strict=True)) / 4
+    assert parts["ce"] == pytest.approx(expected, rel=1e-5)
+    stop_logit, _ = pi.logits(state, observed, available)
+    bce = F.binary_cross_entropy_with_logits(stop_logit, (actions == 0).float())
+    assert parts["bce"] == pytest.approx(float(bce.detach()))
+    loss.backward()
+    assert pi.view_head.weight.grad.abs().sum() > 0
+    # a batch with nothing scored has no view term
+    none = torch.full(view.shape, float("nan"))
+    assert sft_loss(pi, state, observed, available, actions, view_gain=none)[1]["ce"] == 0.0
+
+
 def test_save_load_roundtrip_and_bad_config(tmp_path):
     pi = _policy(use_history=False)
     pi.save(tmp_path / "run")

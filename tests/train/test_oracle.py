@@ -56,6 +56,24 @@ def test_trajectories_follow_the_records_and_the_oracle_rule(oracle_run, tiny_da
     assert meta["prompts"][:5] == eset.subsets
 
 
+def test_trajectories_carry_the_gain_of_every_view_the_oracle_scored(oracle_run):
+    t = load_trajectories(oracle_run).tensors
+    gain, act = t["view_gain"], t["action"]
+    assert gain.shape == t["observed"].shape and gain.dtype == torch.float32
+    scored = ~torch.isnan(gain)
+    # only unseen, available views are scored; and a row either scores them all or none
+    assert not (scored & (t["observed"] | ~t["available"])).any()
+    rows = scored.any(1)
+    assert (scored[rows] == (t["available"] & ~t["observed"])[rows]).all()
+    # a Continue goes to the best-scored view, above the oracle's 0.015
+    cont = act > 0
+    assert rows[cont].all()
+    best_gain, best = torch.nan_to_num(gain, nan=float("-inf")).max(1)
+    assert (best[cont] + 1 == act[cont]).all() and (best_gain[cont] > 0.015).all()
+    # scored rows that stop found no view above the threshold
+    assert (best_gain[rows & ~cont] <= 0.015).all()
+
+
 def test_summary_matches_the_stored_ious(oracle_run):
     traj = load_trajectories(oracle_run)
     t = traj.tensors

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from safetensors.torch import load_file
+from safetensors.torch import load_file, save_file
 
 import activegeo.train.common as common
 from activegeo.data.dataset import GeoDataset
@@ -133,3 +133,25 @@ def test_two_process_gloo_run(tiny_dataset, tiny_localizer, oracle_run, tmp_path
     m = json.loads((out / "metrics.json").read_text())
     assert m["episodes"] == 16 and len(m["history"]) == 2
     assert "selected step" in proc.stdout
+
+
+def test_the_gain_view_target_trains_the_view_head_on_the_oracles_scores(oracle_run, tiny_dataset, tiny_localizer,
+                                                                        tmp_path):
+    run = train_sft(_cfg(tiny_dataset, tiny_localizer, oracle_run, tmp_path / "gain", epochs=2, view_target="gain"),
+                    progress=False)
+    rows = _log(run)
+    assert rows[-1]["losses/view_ce"] < rows[0]["losses/view_ce"]  # the regression's error falls
+    assert json.loads((run / "train_config.json").read_text())["view_target"] == "gain"
+    with pytest.raises(UserError, match="oracle or gain"):
+        train_sft(_cfg(tiny_dataset, tiny_localizer, oracle_run, tmp_path / "bad", view_target="argmax"),
+                  progress=False)
+
+
+def test_the_gain_view_target_refuses_trajectories_without_gains(oracle_run, tiny_dataset, tiny_localizer, tmp_path):
+    old = tmp_path / "old-oracle"
+    shutil.copytree(oracle_run, old)
+    tensors = load_file(str(old / "trajectories.safetensors"))
+    del tensors["view_gain"]
+    save_file(tensors, str(old / "trajectories.safetensors"))
+    with pytest.raises(UserError, match="hold no view gains"):
+        train_sft(_cfg(tiny_dataset, tiny_localizer, old, tmp_path / "sft", view_target="gain"), progress=False)

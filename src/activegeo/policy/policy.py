@@ -169,17 +169,32 @@ def sft_loss(
     available: torch.Tensor,
     actions: torch.Tensor,
     continue_weight: float = 1.0,
+    view_gain: torch.Tensor | None = None,
+    view_tau: float = 0.01,
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """L_SFT = BCE(stop) + CE(view) over oracle decisions (SPEC §8).
 
     ``actions`` (B,) long oracle labels (0 = Stop).  BCE averages over all decisions, CE over
     the Continue ones, with observed and unavailable views masked.  ``continue_weight``
     weights the Continue decisions in the BCE (a weighted mean; 1 = SPEC §8's plain BCE).
+
+    ``view_gain`` (B, M), the oracle's look-ahead gain of every view it scored (NaN elsewhere),
+    replaces the CE (ours): the view logits regress onto ``gain / view_tau`` (mean squared
+    error over every scored view of every decision), so the view head ranks views by the gain
+    they bring on average in a state, not by how often they win the oracle's argmax — a view
+    whose gain varies most wins that argmax most often, whatever its mean.  The policy's view
+    distribution is then ``softmax(expected gain / view_tau)``.  The term is still named
+    ``ce`` in the returned parts.
     """
     stop_logit, view = policy.logits(state, observed, available)
     stop_target = (actions == 0).to(stop_logit.dtype)
     w = torch.where(actions == 0, 1.0, continue_weight).to(stop_logit.dtype)
     bce = (F.binary_cross_entropy_with_logits(stop_logit, stop_target, reduction="none") * w).sum() / w.sum()
+    if view_gain is not None:
+        scored = ~torch.isnan(view_gain) & torch.isfinite(view)
+        target = torch.nan_to_num(view_gain.to(view.dtype)) / view_tau
+        ce = F.mse_loss(view[scored], target[scored]) if scored.any() else stop_logit.sum() * 0
+        return bce + ce, {"bce": float(bce.detach()), "ce": float(ce.detach())}
     cont = actions > 0
     # a batch of only Stop labels has no view term (zero, but still part of the graph)
     ce = F.cross_entropy(view[cont], actions[cont] - 1) if cont.any() else stop_logit.sum() * 0

@@ -327,10 +327,12 @@ class EpisodeBatch:
         observed, available = self.observed[rows].cpu(), self.available[rows].cpu()
         steps, acts = self.n_obs[rows].tolist(), actions.tolist()
         log_probs = [None] * len(acts) if decision.log_prob is None else decision.log_prob.tolist()
+        gains = None if decision.view_gain is None else decision.view_gain.detach().float().cpu()
         for j, r in enumerate(rows.tolist()):
             self.records[r].decisions.append(
                 DecisionRecord(step=steps[j], state=states[j].clone(), observed=observed[j].clone(),
-                               available=available[j].clone(), action=acts[j], log_prob=log_probs[j])
+                               available=available[j].clone(), action=acts[j], log_prob=log_probs[j],
+                               view_gain=None if gains is None else gains[j].clone())
             )
         stops = rows[~go]
         self.live[stops] = False

@@ -170,7 +170,10 @@ class OraclePolicy:
 
     Stop if the current IoU > ``stop_iou`` (strict); else evaluate every unseen available view
     through the localizer from the cached features (batched) and continue with the largest
-    gain if it is > ``min_gain`` (strict), else Stop.  Ties go to the lowest id.
+    gain if it is > ``min_gain`` (strict), else Stop.  Ties go to the lowest id.  The decision
+    carries every scored view's gain (``Decision.view_gain``, NaN where none was scored: rows
+    that stop on the IoU threshold, seen or unavailable views), what SFT's ``--view-target
+    gain`` learns from.
     """
 
     privileged = True
@@ -178,16 +181,16 @@ class OraclePolicy:
     def __init__(self, stop_iou: float = 0.70, min_gain: float = 0.015):
         self.stop_iou, self.min_gain = stop_iou, min_gain
 
-    def decide(self, ctx: StepContext) -> torch.Tensor:
+    def decide(self, ctx: StepContext) -> Decision:
         p = ctx.privileged
         u = p.ious
         M = ctx.observed.shape[1]
         # candidates only for rows that did not already stop on the IoU threshold
         valid = ctx.available & ~ctx.observed & (u <= self.stop_iou)[:, None]
         cand = torch.arange(1, M + 1, device=u.device).expand(len(u), M)
-        gain = torch.nan_to_num(p.lookahead(cand, valid) - u[:, None], nan=float("-inf"))
-        best_gain, best = gain.max(1)
-        return torch.where(best_gain > self.min_gain, best + 1, torch.zeros_like(best))
+        scored = p.lookahead(cand, valid) - u[:, None]
+        best_gain, best = torch.nan_to_num(scored, nan=float("-inf")).max(1)
+        return Decision(torch.where(best_gain > self.min_gain, best + 1, torch.zeros_like(best)), view_gain=scored)
 
 
 class LearnedPolicy:

@@ -36,6 +36,9 @@ class Decision(NamedTuple):
     """(R,) long, 0 = Stop, v = viewpoint id."""
     log_prob: torch.Tensor | None = None
     """(R,) joint log-probability of each action (learned policies), kept in the records."""
+    view_gain: torch.Tensor | None = None
+    """(R, M) what a privileged policy found each view would gain (the oracle: look-ahead IoU
+    minus the current IoU), NaN where it scored none; kept in the records."""
 
 
 @dataclass
@@ -90,6 +93,8 @@ class DecisionRecord:
     """(M,) bool."""
     action: int
     log_prob: float | None
+    view_gain: torch.Tensor | None = None
+    """(M,) float32 look-ahead gain of each view (NaN where not scored), when the policy gave it."""
 
 
 @dataclass

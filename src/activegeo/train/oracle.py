@@ -16,7 +16,8 @@ Output folder::
 Decision tensors (D rows): ``state`` (D, D_state) float32, ``observed`` / ``available``
 (D, M) bool, ``action`` (D,) long (0 = Stop, v = viewpoint id), ``step`` (D,) long
 (observations before the decision), ``decision_episode`` (D,) long (row in the episode
-tensors).  Episode tensors (E rows): ``episode_id``, ``num_views`` (E,) long, ``views``
+tensors), ``view_gain`` (D, M) float32 the look-ahead gain of every view the oracle scored
+(NaN elsewhere; trajectories of earlier releases lack it).  Episode tensors (E rows): ``episode_id``, ``num_views`` (E,) long, ``views``
 (E, max_obs) long padded with 0, ``ious`` (E, max_obs) float64 padded with NaN,
 ``stop_reason`` (E,) long (index into :data:`STOP_REASONS`).
 
@@ -232,6 +233,8 @@ def records_to_tensors(records: list[EpisodeRecord], first_row: int, max_obs: in
         out["state"] = torch.stack([d.state.float() for _, d in decisions])
         out["observed"] = torch.stack([d.observed for _, d in decisions])
         out["available"] = torch.stack([d.available for _, d in decisions])
+        if all(d.view_gain is not None for _, d in decisions):
+            out["view_gain"] = torch.stack([d.view_gain.float() for _, d in decisions])
     return out
 
 

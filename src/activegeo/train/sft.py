@@ -94,6 +94,12 @@ class SFTConfig:
     """Weight the oracle's Continue decisions in the stop BCE by (#Stop / #Continue), so both
     classes weigh the same (ours; off = SPEC §8).  When the oracle rarely continues, the
     plain BCE's stop head is above 0.5 in every state and SFT never takes a second view."""
+    view_target: str = "oracle"
+    """What the view head learns: ``oracle`` = the CE on the oracle's pick (SPEC §8); ``gain`` =
+    ours: regress the view logits onto every scored view's look-ahead gain / ``view_tau``
+    (``policy.sft_loss``), the expected gain instead of the argmax's winner."""
+    view_tau: float = 0.01
+    """With ``view_target=gain``: gain per unit of view logit."""
     val_prompt: str = "P+B+L"
     val_max_episodes: int | None = None
     eval_batch: int = 256
@@ -220,6 +226,12 @@ def train_sft(cfg: SFTConfig, ctx: DistContext | None = None, progress: bool = T
         raise UserError(f"oracle states have {t['state'].shape[1]} features, the localizer gives "
                         f"{loc.state_dim}", Path(cfg.oracle))
     continue_weight = stop_balance_weight(t["action"]) if cfg.stop_balance else 1.0
+    if cfg.view_target not in ("oracle", "gain"):
+        raise UserError(f"--view-target must be oracle or gain, not {cfg.view_target!r}")
+    if cfg.view_target == "gain" and "view_gain" not in t:
+        raise UserError("these oracle trajectories hold no view gains (made before they were recorded); "
+                        "run `activegeo train oracle` again into a new folder", Path(cfg.oracle))
+    gains = t.get("view_gain") if cfg.view_target == "gain" else None
     params = list(policy.parameters())
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     rows_per_rank = data.num_decisions // ctx.world_size
@@ -246,7 +258,8 @@ def train_sft(cfg: SFTConfig, ctx: DistContext | None = None, progress: bool = T
             for b, lo in enumerate(range(0, len(rows), cfg.batch_size)):
                 idx = rows[lo:lo + cfg.batch_size]
                 loss, terms = sft_loss(policy, t["state"][idx], t["observed"][idx], t["available"][idx],
-                                       t["action"][idx], continue_weight)
+                                       t["action"][idx], continue_weight,
+                                       None if gains is None else gains[idx], cfg.view_tau)
                 optimizer_step(loss, params, opt, sched, cfg.grad_clip, ctx, epoch * steps_per_epoch + b, run)
                 sums += torch.tensor([float(loss.detach()), terms["bce"], terms["ce"]], dtype=torch.float64)
             sums = ctx.all_reduce_mean(sums / steps_per_epoch)
