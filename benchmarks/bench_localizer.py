@@ -43,6 +43,15 @@ def episode_probe_parser(description: str, episodes: int) -> argparse.ArgumentPa
     return ap
 
 
+def add_prior_flags(ap: argparse.ArgumentParser) -> None:
+    """--pose-prior, --epipolar, --view-tracks: the evaluation's priors (all off by default)."""
+    ap.add_argument("--pose-prior", action="store_true", help="every decode adds the prompt's pose prior")
+    ap.add_argument("--epipolar", action="store_true",
+                    help="with --pose-prior: every later view's re-id match adds the prompt's epipolar band")
+    ap.add_argument("--view-tracks", type=float, default=0.0,
+                    help="with --pose-prior: every later view's re-id match joins the satellite prior at this weight")
+
+
 @dataclass
 class EpisodeProbe:
     """What a probe of :func:`episode_probe_parser`'s arguments works on."""

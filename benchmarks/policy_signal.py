@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from bench_localizer import episode_probe_parser
+from bench_localizer import add_prior_flags, episode_probe_parser
 from view_sensitivity import LookaheadRecorder
 
 from activegeo.data.dataset import GeoDataset
@@ -89,11 +89,7 @@ def main() -> None:
     ap.set_defaults(split="val")
     ap.add_argument("--fit-episodes", type=int, default=3000, help="train episodes the two fits learn from")
     ap.add_argument("--lam", type=float, default=0.01, help="cost per view for the net column (GRPO's λ)")
-    ap.add_argument("--pose-prior", action="store_true", help="every decode adds the prompt's pose prior")
-    ap.add_argument("--epipolar", action="store_true",
-                    help="with --pose-prior: every later view's re-id match adds the prompt's epipolar band")
-    ap.add_argument("--view-tracks", type=float, default=0.0,
-                    help="with --pose-prior: every later view's re-id match joins the satellite prior at this weight")
+    add_prior_flags(ap)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
 

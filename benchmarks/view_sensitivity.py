@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from bench_localizer import episode_probe_parser
+from bench_localizer import add_prior_flags, episode_probe_parser
 
 from activegeo.data.dataset import GeoDataset
 from activegeo.eval.run import evaluate
@@ -49,11 +49,7 @@ class LookaheadRecorder:
 
 def main() -> None:
     ap = episode_probe_parser(__doc__.splitlines()[0], episodes=300)
-    ap.add_argument("--pose-prior", action="store_true", help="every decode adds the prompt's pose prior")
-    ap.add_argument("--epipolar", action="store_true",
-                    help="with --pose-prior: every later view's re-id match adds the prompt's epipolar band")
-    ap.add_argument("--view-tracks", type=float, default=0.0,
-                    help="with --pose-prior: every later view's re-id match joins the satellite prior at this weight")
+    add_prior_flags(ap)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
 
