@@ -145,6 +145,9 @@ def test_the_gain_view_target_trains_the_view_head_on_the_oracles_scores(oracle_
     with pytest.raises(UserError, match="oracle or gain"):
         train_sft(_cfg(tiny_dataset, tiny_localizer, oracle_run, tmp_path / "bad", view_target="argmax"),
                   progress=False)
+    with pytest.raises(UserError, match="view-tau must be > 0"):
+        train_sft(_cfg(tiny_dataset, tiny_localizer, oracle_run, tmp_path / "bad-tau", view_target="gain",
+                       view_tau=0.0), progress=False)
 
 
 def test_the_gain_view_target_refuses_trajectories_without_gains(oracle_run, tiny_dataset, tiny_localizer, tmp_path):

@@ -181,8 +181,8 @@ def sft_loss(
     ``view_gain`` (B, M), the oracle's look-ahead gain of every view it scored (NaN elsewhere),
     replaces the CE (ours): the view logits regress onto ``gain / view_tau`` (mean squared
     error over every scored view of every decision), so the view head ranks views by the gain
-    they bring on average in a state, not by how often they win the oracle's argmax — a view
-    whose gain varies most wins that argmax most often, whatever its mean.  The policy's view
+    they bring on average in a state, not by how often they win the oracle's argmax (over ~50
+    noisy gains, a view whose gain varies more wins it more often, whatever its mean).  The policy's view
     distribution is then ``softmax(expected gain / view_tau)``.  The term is still named
     ``ce`` in the returned parts.
     """

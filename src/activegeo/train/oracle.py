@@ -17,9 +17,9 @@ Decision tensors (D rows): ``state`` (D, D_state) float32, ``observed`` / ``avai
 (D, M) bool, ``action`` (D,) long (0 = Stop, v = viewpoint id), ``step`` (D,) long
 (observations before the decision), ``decision_episode`` (D,) long (row in the episode
 tensors), ``view_gain`` (D, M) float32 the look-ahead gain of every view the oracle scored
-(NaN elsewhere; trajectories of earlier releases lack it).  Episode tensors (E rows): ``episode_id``, ``num_views`` (E,) long, ``views``
-(E, max_obs) long padded with 0, ``ious`` (E, max_obs) float64 padded with NaN,
-``stop_reason`` (E,) long (index into :data:`STOP_REASONS`).
+(NaN elsewhere; trajectories of earlier releases lack it).  Episode tensors (E rows):
+``episode_id``, ``num_views`` (E,) long, ``views`` (E, max_obs) long padded with 0, ``ious``
+(E, max_obs) float64 padded with NaN, ``stop_reason`` (E,) long (index into :data:`STOP_REASONS`).
 
 Episodes are processed in chunks; a chunk file is written whole (atomically), so a killed
 run resumes at the first missing chunk, and a rerun of a finished folder is a no-op.  Under

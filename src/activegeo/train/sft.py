@@ -228,6 +228,8 @@ def train_sft(cfg: SFTConfig, ctx: DistContext | None = None, progress: bool = T
     continue_weight = stop_balance_weight(t["action"]) if cfg.stop_balance else 1.0
     if cfg.view_target not in ("oracle", "gain"):
         raise UserError(f"--view-target must be oracle or gain, not {cfg.view_target!r}")
+    if not cfg.view_tau > 0:
+        raise UserError(f"--view-tau must be > 0, not {cfg.view_tau}")
     if cfg.view_target == "gain" and "view_gain" not in t:
         raise UserError("these oracle trajectories hold no view gains (made before they were recorded); "
                         "run `activegeo train oracle` again into a new folder", Path(cfg.oracle))
