@@ -47,10 +47,9 @@ def probe_split(loc, tok, ds: GeoDataset, args, episodes=None, max_episodes: int
              precision=args.precision, pose_prior=args.pose_prior, epipolar=args.epipolar,
              view_tracks=args.view_tracks)
     gain = np.concatenate(recorder.candidates) - np.concatenate(recorder.first)[:, None]
-    available = ~np.isnan(gain)
-    available[np.arange(len(gain)), [e.initial_view - 1 for e in recorder.episodes]] = True
     fixed = FixedKPolicy(2)
-    first = [fixed.view_order(e, a)[0] for e, a in zip(recorder.episodes, available, strict=True)]
+    first = [fixed.view_order(e, a)[0] for e, a in
+             zip(recorder.episodes, np.concatenate(recorder.available), strict=True)]
     return {"state": np.concatenate(recorder.states), "gain": gain,
             "fixed": gain[np.arange(len(gain)), np.asarray(first) - 1],
             "initial": np.array([e.initial_view for e in recorder.episodes])}

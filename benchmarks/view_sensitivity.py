@@ -26,13 +26,14 @@ from activegeo.rollout.engine import STOP
 
 
 class LookaheadRecorder:
-    """A privileged policy that scores every candidate view once, records it (and the state the
-    policy would see), and stops."""
+    """A privileged policy that scores every candidate view once, records it (with the state the
+    policy would see and the availability mask), and stops."""
 
     privileged = True
 
     def __init__(self):
         self.states: list[np.ndarray] = []
+        self.available: list[np.ndarray] = []
         self.first: list[np.ndarray] = []
         self.candidates: list[np.ndarray] = []
         self.episodes: list = []
@@ -41,6 +42,7 @@ class LookaheadRecorder:
         rows, M = len(ctx.step), ctx.observed.shape[1]
         views = torch.arange(1, M + 1, device=ctx.observed.device).expand(rows, M)
         self.states.append(ctx.state.cpu().numpy())
+        self.available.append(ctx.available.cpu().numpy())
         self.first.append(ctx.privileged.ious.cpu().numpy())
         self.episodes += ctx.episodes
         self.candidates.append(ctx.privileged.lookahead(views, ctx.available & ~ctx.observed).cpu().numpy())

@@ -206,6 +206,10 @@ def _epoch_rows(n_total: int, seed: int, epoch: int, ctx: DistContext) -> torch.
 
 def train_sft(cfg: SFTConfig, ctx: DistContext | None = None, progress: bool = True) -> Path:
     """Train (or resume) one SFT run; returns the run folder."""
+    if cfg.view_target not in ("oracle", "gain"):
+        raise UserError(f"--view-target must be oracle or gain, not {cfg.view_target!r}")
+    if not cfg.view_tau > 0:
+        raise UserError(f"--view-tau must be > 0, not {cfg.view_tau}")
     ctx = ctx or init_distributed()
     run = Path(cfg.out)
     key = run_key(cfg)
@@ -226,10 +230,6 @@ def train_sft(cfg: SFTConfig, ctx: DistContext | None = None, progress: bool = T
         raise UserError(f"oracle states have {t['state'].shape[1]} features, the localizer gives "
                         f"{loc.state_dim}", Path(cfg.oracle))
     continue_weight = stop_balance_weight(t["action"]) if cfg.stop_balance else 1.0
-    if cfg.view_target not in ("oracle", "gain"):
-        raise UserError(f"--view-target must be oracle or gain, not {cfg.view_target!r}")
-    if not cfg.view_tau > 0:
-        raise UserError(f"--view-tau must be > 0, not {cfg.view_tau}")
     if cfg.view_target == "gain" and "view_gain" not in t:
         raise UserError("these oracle trajectories hold no view gains (made before they were recorded); "
                         "run `activegeo train oracle` again into a new folder", Path(cfg.oracle))
