@@ -257,22 +257,10 @@ def test_target_view_dataset_samples_and_batches(tmp_path):
     items = [tv[i] for i in range(4)]
     assert items[0]["view"].shape == (3, UAV_PX, UAV_PX) and items[0]["view"].dtype == torch.float32
     assert items[0]["satellite"].shape == (3, SAT_PX, SAT_PX)
-    expected = torch.from_numpy(ds.load_view("s00000", 5)).permute(2, 0, 1).float() / 255
+    expected = torch.from_numpy(ds.load_view("s00000", 5).copy()).permute(2, 0, 1).float() / 255
     torch.testing.assert_close(items[1]["view"], expected)
     x0, y0, x1, y1 = target_line("s00000", 0)["sat_box"]
     torch.testing.assert_close(items[0]["target"], torch.tensor(
         [(x0 + x1) / 2 / SAT_PX, (y0 + y1) / 2 / SAT_PX, (x1 - x0) / SAT_PX, (y1 - y0) / SAT_PX]))
     assert list(items[0]["prompt"]["point"]) == [8.0, 8.0] and len(items[0]["prompt"]["box"]) == 4
     assert [it["scene"] for it in items] == ["s00000"] * 4 and [it["view_id"] for it in items] == [1, 5, 7, 9]
-
-
-def test_target_view_dataset_image_cache_keeps_to_its_budget(tmp_path):
-    write_dataset(tmp_path)
-    ds = GeoDataset(tmp_path, "test")
-    view_bytes = UAV_PX * UAV_PX * 3
-    tv = TargetViewDataset(ds, cache_bytes=2 * view_bytes)
-    for view_id in (1, 3, 5):
-        np.testing.assert_array_equal(tv.view("s00000", view_id), ds.load_view("s00000", view_id))
-    assert tv._cached_bytes == 2 * view_bytes  # the third view did not fit
-    assert tv.view("s00000", 1) is tv.view("s00000", 1) and tv.view("s00000", 5) is not tv.view("s00000", 5)
-    np.testing.assert_array_equal(TargetViewDataset(ds).satellite("s00001"), ds.load_satellite("s00001"))

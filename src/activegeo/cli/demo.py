@@ -25,11 +25,13 @@ def register(subparsers) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
+    from activegeo.data.image_cache import DECODED
     from activegeo.pipeline import format_table, run_demo
     from activegeo.report.html import write_report
     from activegeo.utils.io import atomic_write_json, atomic_write_text
 
     t0 = time.time()
+    reads_before = DECODED.misses, DECODED.hits
     out = Path(args.out)
     rows, log = run_demo(out, args.preset, args.seed, args.workers, progress=not args.no_progress)
     report = log.run("report", False, lambda: write_report(out))
@@ -38,6 +40,9 @@ def _run(args: argparse.Namespace) -> int:
     atomic_write_text(out / "table.md", table + "\n")
     atomic_write_json(out / "summary.json", {"preset": args.preset, "seed": args.seed,
                                              "seconds": round(elapsed, 1), "stages": log.lines,
+                                             # what the process's decoded-image store saved
+                                             "images": {"decoded": DECODED.misses - reads_before[0],
+                                                        "from_memory": DECODED.hits - reads_before[1]},
                                              "rows": [{k: r[k] for k in ("split", "prompt", "policy", "label", "episodes",
                                                                          "miou", "acc25", "acc50", "avg_views")}
                                                       for r in rows]})

@@ -3,7 +3,8 @@
 ``GeoDataset(root, split)`` parses ``manifest.json`` (optional for real University-1652
 folders), ``<split>/annotations.jsonl`` and ``<split>/episodes.jsonl``, checks them cheaply
 (schema, ranges, boxes inside images, references, files present, paths inside the root) and
-loads images lazily as ``np.uint8 (H, W, 3)`` RGB.  The layout is :mod:`activegeo.data.layout`,
+loads images lazily as read-only ``np.uint8 (H, W, 3)`` RGB, each decoded once per process
+(:mod:`activegeo.data.image_cache`).  The layout is :mod:`activegeo.data.layout`,
 the line and manifest schema :mod:`activegeo.data.schema`.
 """
 
@@ -14,10 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
+from activegeo.data.image_cache import DECODED
 from activegeo.data.layout import (
     DEFAULT_NUM_VIEWS,
     check_name,
-    decode_image,
     find_image,
     image_size,
     list_views,
@@ -336,12 +337,12 @@ class GeoDataset:
         return self.split_dir / "drone" / scene / self._view_paths[scene][view_id]
 
     def load_satellite(self, scene: str) -> np.ndarray:
-        """-> np.uint8 (S, S, 3) RGB."""
-        return decode_image(self.satellite_path(scene), self._sat_wh.get(scene))
+        """-> read-only np.uint8 (S, S, 3) RGB."""
+        return DECODED.load(self.satellite_path(scene), self._sat_wh.get(scene))
 
     def load_view(self, scene: str, view_id: int) -> np.ndarray:
-        """-> np.uint8 (U, U, 3) RGB of an available view."""
-        return decode_image(self.view_path(scene, view_id), self._uav_wh.get(scene))
+        """-> read-only np.uint8 (U, U, 3) RGB of an available view."""
+        return DECODED.load(self.view_path(scene, view_id), self._uav_wh.get(scene))
 
     def available_views(self, scene: str) -> np.ndarray:
         """-> np.bool_ (M,), index ``view_id - 1``; False = declared unavailable or no file."""

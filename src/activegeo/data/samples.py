@@ -11,8 +11,8 @@ from activegeo.geometry.boxes import cxcywh_to_xyxy, denormalize, normalize, xyx
 
 
 def to_tensor(image: np.ndarray) -> torch.Tensor:
-    """np.uint8 (H, W, 3) -> float32 (3, H, W) in [0, 1]."""
-    return torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float().div_(255.0)
+    """np.uint8 (H, W, 3), read-only or not -> float32 (3, H, W) in [0, 1]."""
+    return torch.from_numpy(np.array(image)).permute(2, 0, 1).float().div_(255.0)
 
 
 def prompt_item(target, view_id: int, view_px: int) -> dict:
@@ -43,15 +43,8 @@ class TargetViewDataset(torch.utils.data.Dataset):
     * ``scene`` str, ``target_id`` int, ``view_id`` int.
     """
 
-    def __init__(self, ds: GeoDataset, min_visibility: float = 0.15, cache_bytes: int = 3 << 30):
+    def __init__(self, ds: GeoDataset, min_visibility: float = 0.15):
         self.ds = ds
-        # decoded uint8 images are kept up to ``cache_bytes``: each satellite serves ~140
-        # samples of its scene in ``demo`` and each view several, and PNG decoding was a
-        # third of a stage-0 training step (the demo's ~110k views and 2k satellites need
-        # ~1.4 GB)
-        self._images: dict[tuple[str, int], np.ndarray] = {}
-        self.cache_bytes = cache_bytes
-        self._cached_bytes = 0
         self.samples: list[tuple[str, int, int]] = []
         for t in ds.targets:
             ok = ds.available_views(t.scene) & (t.visibility >= min_visibility)
@@ -61,23 +54,13 @@ class TargetViewDataset(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return len(self.samples)
 
-    def _cached(self, scene: str, view_id: int) -> np.ndarray:
-        """Image ``view_id`` of ``scene`` (0 = the satellite), decoded once while the budget lasts."""
-        image = self._images.get((scene, view_id))
-        if image is None:
-            image = self.ds.load_satellite(scene) if view_id == 0 else self.ds.load_view(scene, view_id)
-            if self._cached_bytes + image.nbytes <= self.cache_bytes:
-                self._images[(scene, view_id)] = image
-                self._cached_bytes += image.nbytes
-        return image
-
     def satellite(self, scene: str) -> np.ndarray:
-        """(S, S, 3) uint8 satellite of ``scene`` (cached)."""
-        return self._cached(scene, 0)
+        """(S, S, 3) read-only uint8 satellite of ``scene`` (decoded once per process)."""
+        return self.ds.load_satellite(scene)
 
     def view(self, scene: str, view_id: int) -> np.ndarray:
-        """(U, U, 3) uint8 drone view ``view_id`` (1-based) of ``scene`` (cached)."""
-        return self._cached(scene, view_id)
+        """(U, U, 3) read-only uint8 drone view ``view_id`` (1-based) of ``scene``."""
+        return self.ds.load_view(scene, view_id)
 
     def __getitem__(self, i: int) -> dict:
         scene, target_id, view_id = self.samples[i]
