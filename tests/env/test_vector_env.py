@@ -36,8 +36,9 @@ def test_autoreset_mode_is_gymnasiums_default_and_declared():
     assert vec.observation_space == sync.observation_space
 
 
-def test_steps_like_sync_vector_env_of_single_envs():
-    vec, sync = _pair()
+@pytest.mark.parametrize("reward", [REWARD, RewardConfig(lam=0.02, gain_over="last")], ids=["best", "last"])
+def test_steps_like_sync_vector_env_of_single_envs(reward):
+    vec, sync = _pair(reward)
     obs_v, info_v = vec.reset(seed=0)
     obs_s, info_s = sync.reset(seed=0)
     rng = np.random.default_rng(0)

@@ -13,6 +13,19 @@ def test_gain_against_best_so_far_and_stop_is_zero():
     np.testing.assert_allclose(r, [-0.31, -0.11, 0.0])
 
 
+def test_gain_over_the_last_answer_telescopes_to_the_final_iou():
+    # u: 0.6 -> 0.3 -> 0.5, then Stop.  r1 = 0.3 - 0.6 - λ; r2 = 0.5 - 0.3 - λ (not - 0.6); Stop 0
+    cfg = RewardConfig(lam=0.01, gain_over="last")
+    r = step_rewards([0.6, 0.3, 0.5], [0.1, 0.2, 0.1], [1, 2, 3], stopped=True, cfg=cfg)
+    np.testing.assert_allclose(r, [-0.31, 0.19, 0.0])
+    assert returns_to_go(r)[0] == pytest.approx(0.5 - 0.6 - 2 * 0.01)  # final - first - costs
+    # the Δρ fallback reads the last distance too: rho 0.2 -> 0.4 -> 0.3 with every IoU 0
+    r = step_rewards([0.0, 0.0, 0.0], [0.2, 0.4, 0.3], [1, 2, 3], stopped=False, cfg=cfg)
+    np.testing.assert_allclose(r, [-0.21, 0.09])
+    with pytest.raises(ValueError, match="gain_over"):
+        RewardConfig(gain_over="mean")
+
+
 def test_delta_rho_when_both_ious_are_zero():
     # u = 0, 0, 0.3; rho = 0.3, 0.2, 0.1; ended by the limit (no Stop decision)
     # r1: u_max = 0 and u2 = 0 -> Δρ = 0.3 - 0.2, minus λ;  r2: u3 > 0 -> 0.3 - 0 - λ

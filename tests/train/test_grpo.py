@@ -26,6 +26,7 @@ from activegeo.train.grpo import (
     train_grpo,
 )
 from activegeo.train.oracle import episode_set
+from activegeo.utils.errors import UserError
 
 TORCHRUN = shutil.which("torchrun") or str(Path(sys.executable).with_name("torchrun"))
 LOGGED = ("charts/reward_mean", "charts/zero_var_groups", "losses/approx_kl", "charts/clipfrac", "charts/avg_views")
@@ -79,6 +80,29 @@ def test_rollouts_are_seeded_per_episode_and_batch_holds_every_decision(tiny_dat
     first = episode_rewards(together[0], cfg)
     assert batch["returns"][0].item() == pytest.approx(first.sum())
     assert batch["traj_return"][0].item() == pytest.approx(first.sum())
+
+
+def test_gain_over_last_returns_final_minus_first_iou_and_a_bad_choice_is_refused(
+        tiny_dataset, tiny_localizer, sft_run, tmp_path):
+    loc, tok, _ = load_trained_localizer(tiny_localizer)
+    ds = GeoDataset(tiny_dataset, "train")
+    eset = episode_set(ds, tok, ds.episodes[:3], "random", 0)
+    records = rollout(loc, FeatureCache(loc, ds, "cpu"), eset, [0, 1, 2], load_trained_policy(sft_run)[0], 6,
+                      seed=0, iteration=5)
+    cfg = RewardConfig(lam=0.05, gain_over="last", delta_rho=False)
+    batch = decision_batch(records, 6, cfg, None, "cpu")
+    row, checked = 0, 0
+    for r in records:
+        if len(r.views) > 1:  # the first decision's return: what the views changed, minus their cost
+            assert batch["returns"][row].item() == pytest.approx(r.ious[-1] - r.ious[0] - 0.05 * (len(r.views) - 1))
+            checked += 1
+        row += len(r.decisions)
+    assert checked > 0
+    bad = dataclasses.replace(preset("tiny"), sft=str(sft_run), localizer=str(tiny_localizer), data=str(tiny_dataset),
+                              out=str(tmp_path / "g"), gain_over="mean")
+    with pytest.raises(UserError, match="--gain-over"):
+        train_grpo(bad, progress=False)
+    assert not (tmp_path / "g").exists()
 
 
 def test_selection_keeps_views_at_most_the_sft_policys():

@@ -80,14 +80,14 @@ class ActiveGeoEnv(gym.Env):
 
     @classmethod
     def from_paths(cls, data: str | Path, localizer: str | Path, split: str = "train", prompt: str = "P+B+L",
-                   lam: float = 0.01, lam_move: float = 0.0, delta_rho: bool = True,
+                   lam: float = 0.01, lam_move: float = 0.0, delta_rho: bool = True, gain_over: str = "best",
                    max_episodes: int | None = None, device: str = "cpu", pose_prior: bool = False,
                    epipolar: bool = False, view_tracks: float = 0.0, **kw) -> ActiveGeoEnv:
         """Dataset root + localizer run folder -> env over the split's episodes (see
         :func:`activegeo.env.world.load_world`); ``kw`` as in ``__init__``."""
         w = load_world(data, localizer, split, prompt, max_episodes, device, pose_prior, epipolar, view_tracks)
         return cls(w.localizer, w.cache, w.episodes, w.prompt, w.sat_px,
-                   RewardConfig(lam, lam_move, delta_rho), angles_deg=w.angles_deg,
+                   RewardConfig(lam, lam_move, delta_rho, gain_over), angles_deg=w.angles_deg,
                    sat_log_prior=w.sat_log_prior, view_log_prior=w.view_log_prior, view_tracks=w.view_tracks, **kw)
 
     def _start(self, index: int) -> EpisodeBatch:

@@ -81,13 +81,13 @@ class ActiveGeoVectorEnv(VectorEnv):
 
     @classmethod
     def from_paths(cls, data: str | Path, localizer: str | Path, num_envs: int = 8, split: str = "train",
-                   prompt: str = "P+B+L", lam: float = 0.01, lam_move: float = 0.0, delta_rho: bool = True,
+                   prompt: str = "P+B+L", lam: float = 0.01, lam_move: float = 0.0, delta_rho: bool = True, gain_over: str = "best",
                    max_episodes: int | None = None, device: str = "cpu", pose_prior: bool = False,
                    epipolar: bool = False, view_tracks: float = 0.0, **kw) -> ActiveGeoVectorEnv:
         """Dataset root + localizer run folder -> vector env (see :func:`activegeo.env.world.load_world`)."""
         w = load_world(data, localizer, split, prompt, max_episodes, device, pose_prior, epipolar, view_tracks)
         return cls(w.localizer, w.cache, w.episodes, w.prompt, w.sat_px, num_envs,
-                   RewardConfig(lam, lam_move, delta_rho), angles_deg=w.angles_deg,
+                   RewardConfig(lam, lam_move, delta_rho, gain_over), angles_deg=w.angles_deg,
                    sat_log_prior=w.sat_log_prior, view_log_prior=w.view_log_prior, view_tracks=w.view_tracks, **kw)
 
     # --- episodes ---------------------------------------------------------------------------
@@ -175,8 +175,11 @@ class ActiveGeoVectorEnv(VectorEnv):
         if len(rows) == 0:
             return np.zeros(0)
         recs = [self._batch.records[r] for r in rows]
-        u_max = np.array([max(r.ious[:-1]) for r in recs])
-        rho_min = np.array([min(r.rhos[:-1]) for r in recs])
+        if self.reward_cfg.gain_over == "best":
+            u_max = np.array([max(r.ious[:-1]) for r in recs])
+            rho_min = np.array([min(r.rhos[:-1]) for r in recs])
+        else:
+            u_max, rho_min = np.array([r.ious[-2] for r in recs]), np.array([r.rhos[-2] for r in recs])
         cost = np.full(len(recs), self.reward_cfg.lam)
         if self.reward_cfg.lam_move:
             prev, new = np.array([r.views[-2:] for r in recs]).T

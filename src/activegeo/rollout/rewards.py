@@ -11,6 +11,13 @@ no view left) has no decision after its last observation.  Rewards, one per deci
   ``Δρ_t - cost_t`` with ``Δρ_t = min_{k<=t} rho_k - rho_{t+1}``
 * otherwise: ``(u_{t+1} - u_t^max) - cost_t`` with ``u_t^max = max_{k<=t} u_k``
 
+``gain_over="last"`` (ours) measures each gain against the current answer instead: ``u_t``
+for ``u_t^max`` and ``rho_t`` for ``rho_t^min``.  The agent answers with its last box, and
+over a trajectory that reward telescopes to ``u_T - u_1 - sum(cost)``, exactly what the
+evaluation scores.  SPEC's best-so-far baseline makes every view after a lucky one pay for
+that luck: on seed 0's demo, random 1-4 views with 3 Continues sum to -0.071 before any cost
+while their final IoU gains +0.009 (README).
+
 ``cost_t = lam + lam_move * angle(v_t, v_{t+1})``, the angle flown around the scene centre
 in **degrees** (``ViewpointGrid.angle_between_deg``); ``lam_move = 0`` is the paper's flat
 cost, so ``lam_move`` is "reward per degree flown".
@@ -32,6 +39,15 @@ class RewardConfig:
     """Extra cost per degree flown between consecutive viewpoints (0 = the paper's reward)."""
     delta_rho: bool = True
     """Use the centre-distance fallback when both u_t^max and u_{t+1} are 0 (paper ablation)."""
+    gain_over: str = "best"
+    """``best``: gains over the best IoU so far (SPEC §9); ``last``: over the current answer's (ours)."""
+
+    def __post_init__(self):
+        if self.gain_over not in GAIN_OVER:
+            raise ValueError(f"gain_over must be one of {', '.join(GAIN_OVER)} (got {self.gain_over!r})")
+
+
+GAIN_OVER = ("best", "last")
 
 
 def step_rewards(
@@ -58,8 +74,11 @@ def step_rewards(
     if cfg.lam_move:
         v = np.asarray(views, dtype=np.int64)
         cost = cost + cfg.lam_move * np.asarray(angles_deg)[v[:-1] - 1, v[1:] - 1]
-    rewards = list(continue_reward(np.maximum.accumulate(u)[:-1], u[1:], np.minimum.accumulate(rho)[:-1],
-                                   rho[1:], cost, cfg.delta_rho))
+    if cfg.gain_over == "best":
+        u_ref, rho_ref = np.maximum.accumulate(u)[:-1], np.minimum.accumulate(rho)[:-1]
+    else:
+        u_ref, rho_ref = u[:-1], rho[:-1]
+    rewards = list(continue_reward(u_ref, u[1:], rho_ref, rho[1:], cost, cfg.delta_rho))
     if stopped:
         rewards.append(0.0)
     return np.asarray(rewards, dtype=np.float64)
@@ -67,8 +86,9 @@ def step_rewards(
 
 def continue_reward(u_max, u_next, rho_min, rho_next, cost, delta_rho: bool = True) -> np.ndarray:
     """The reward of Continue decisions, elementwise over arrays of one shape: ``u_max`` =
-    max IoU so far, ``u_next`` = IoU after the new view, ``rho_min`` / ``rho_next`` the same
-    for the normalized centre distance, ``cost`` = lam (+ lam_move * degrees flown)."""
+    the IoU the gain is measured against (the max so far; the current one with
+    ``gain_over="last"``), ``u_next`` = IoU after the new view, ``rho_min`` / ``rho_next`` the
+    same for the normalized centre distance, ``cost`` = lam (+ lam_move * degrees flown)."""
     u_max, u_next = np.asarray(u_max, np.float64), np.asarray(u_next, np.float64)
     gain = u_next - u_max
     if delta_rho:

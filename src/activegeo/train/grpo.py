@@ -38,7 +38,7 @@ from activegeo.models.feature_cache import FeatureCache
 from activegeo.policy.checkpoint import load_trained_policy
 from activegeo.policy.policy import ActionPolicy
 from activegeo.rollout.engine import Decision, EpisodeRecord, StepContext, run_episodes
-from activegeo.rollout.rewards import RewardConfig, episode_rewards, returns_to_go
+from activegeo.rollout.rewards import GAIN_OVER, RewardConfig, episode_rewards, returns_to_go
 from activegeo.train.common import (
     DistContext,
     check_run_key,
@@ -85,6 +85,10 @@ class GRPOConfig:
     """Extra cost per degree flown between consecutive viewpoints."""
     delta_rho: bool = True
     """Centre-distance fallback when both u_t^max and u_{t+1} are 0."""
+    gain_over: str = "best"
+    """What a view's gain is measured against: ``best`` IoU so far (SPEC §9) or the ``last``
+    answer's (ours: the return then telescopes to final IoU - first IoU - costs, the
+    evaluation's own score; ``rollout.rewards``)."""
     group: int = 32
     """Trajectories sampled per initial episode (G)."""
     epochs: int = 2
@@ -244,6 +248,8 @@ def _iteration_rows(n_eps: int, per_iter: int, seed: int, it: int, iters_per_epo
 
 def train_grpo(cfg: GRPOConfig, ctx: DistContext | None = None, progress: bool = True) -> Path:
     """Train (or resume) one GRPO run; returns the run folder."""
+    if cfg.gain_over not in GAIN_OVER:
+        raise UserError(f"--gain-over must be one of {', '.join(GAIN_OVER)} (got {cfg.gain_over!r})")
     ctx = ctx or init_distributed()
     run = Path(cfg.out)
     key = run_key(cfg)
@@ -274,7 +280,7 @@ def train_grpo(cfg: GRPOConfig, ctx: DistContext | None = None, progress: bool =
         if train.grid is None:
             raise UserError("--lam-move needs the viewpoint grid of manifest.json", Path(cfg.data))
         angles = train.grid.angle_between_deg()
-    rewards = RewardConfig(cfg.lam, cfg.lam_move, cfg.delta_rho)
+    rewards = RewardConfig(cfg.lam, cfg.lam_move, cfg.delta_rho, cfg.gain_over)
     params = list(policy.parameters())
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = warmup_cosine(opt, cfg.warmup, total * cfg.update_passes)
