@@ -2,7 +2,8 @@
 
 The demo's stages each open the training split anew (encoder, base, multi-view, oracle,
 GRPO) and read the same ~110k drone views and 2k satellites; decoding a 64-px PNG takes
-~0.6 ms, so each stage spent about a minute re-decoding what the previous one had decoded.
+~0.6 ms, and the demo's process reads an image already decoded ~316k times (its
+``summary.json`` counts them): about 3 minutes of decoding saved.
 :data:`DECODED` keeps each decoded image once per process, keyed by the file's path, size and
 inode, modification and change times (a file rewritten or replaced is decoded again; only an
 in-place rewrite to the same size within one tick of the file system's clock would go unseen)
@@ -23,7 +24,7 @@ import numpy as np
 from activegeo.data.layout import decode_image
 
 DEFAULT_BUDGET_BYTES = 3 << 30
-"""3 GiB: the demo's decoded train, val and test images need ~1.6 GB."""
+"""3 GiB: the demo's ~122k decoded images (every split) take ~1.5 GB."""
 
 
 class DecodedImages:
