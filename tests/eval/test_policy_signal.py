@@ -2,23 +2,17 @@
 
 from __future__ import annotations
 
-import importlib
-import sys
-
 import numpy as np
 import pytest
 
-from benchmark_runner import BENCHMARKS, run_benchmark
+from benchmark_runner import imported_benchmark, run_benchmark
 from models.helpers import DUAL_REID, untrained_run
 
 
 @pytest.fixture(scope="module")
 def signal():
-    sys.path.insert(0, str(BENCHMARKS))
-    try:
-        yield importlib.import_module("policy_signal")
-    finally:
-        sys.path.remove(str(BENCHMARKS))
+    with imported_benchmark("policy_signal") as module:
+        yield module
 
 
 def test_continuing_the_top_share_by_score_counts_gain_views_and_cost(signal):

@@ -2,13 +2,11 @@
 
 from __future__ import annotations
 
-import importlib
 import json
-import sys
 
 import pytest
 
-from benchmark_runner import BENCHMARKS, run_benchmark
+from benchmark_runner import imported_benchmark, run_benchmark
 
 
 def _record(views, ious, stop="policy"):
@@ -25,11 +23,8 @@ RECORDS = [
 
 @pytest.fixture(scope="module")
 def reward_audit():
-    sys.path.insert(0, str(BENCHMARKS))
-    try:
-        yield importlib.import_module("reward_audit")
-    finally:
-        sys.path.remove(str(BENCHMARKS))
+    with imported_benchmark("reward_audit") as module:
+        yield module
 
 
 def test_both_returns_by_hand(reward_audit):
