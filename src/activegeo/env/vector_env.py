@@ -27,7 +27,7 @@ from activegeo.env.gym_env import observation_space
 from activegeo.env.world import load_world
 from activegeo.geometry.pose_prior import ViewTracks
 from activegeo.rollout.engine import MAX_OBSERVATIONS, STOP, EpisodeBatch, EpisodeSpec, prior_rows
-from activegeo.rollout.rewards import RewardConfig, continue_reward
+from activegeo.rollout.rewards import RewardConfig, continue_reward, gain_reference
 
 
 class ActiveGeoVectorEnv(VectorEnv):
@@ -175,11 +175,10 @@ class ActiveGeoVectorEnv(VectorEnv):
         if len(rows) == 0:
             return np.zeros(0)
         recs = [self._batch.records[r] for r in rows]
-        if self.reward_cfg.gain_over == "best":
-            u_max = np.array([max(r.ious[:-1]) for r in recs])
-            rho_min = np.array([min(r.rhos[:-1]) for r in recs])
-        else:
-            u_max, rho_min = np.array([r.ious[-2] for r in recs]), np.array([r.rhos[-2] for r in recs])
+        # (R, 2): IoU and centre distance the last Continue's gain is measured against
+        refs = np.array([[ref[-1] for ref in gain_reference(r.ious, r.rhos, self.reward_cfg.gain_over)]
+                         for r in recs])
+        u_max, rho_min = refs[:, 0], refs[:, 1]
         cost = np.full(len(recs), self.reward_cfg.lam)
         if self.reward_cfg.lam_move:
             prev, new = np.array([r.views[-2:] for r in recs]).T

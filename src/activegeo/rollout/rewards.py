@@ -74,14 +74,21 @@ def step_rewards(
     if cfg.lam_move:
         v = np.asarray(views, dtype=np.int64)
         cost = cost + cfg.lam_move * np.asarray(angles_deg)[v[:-1] - 1, v[1:] - 1]
-    if cfg.gain_over == "best":
-        u_ref, rho_ref = np.maximum.accumulate(u)[:-1], np.minimum.accumulate(rho)[:-1]
-    else:
-        u_ref, rho_ref = u[:-1], rho[:-1]
+    u_ref, rho_ref = gain_reference(u, rho, cfg.gain_over)
     rewards = list(continue_reward(u_ref, u[1:], rho_ref, rho[1:], cost, cfg.delta_rho))
     if stopped:
         rewards.append(0.0)
     return np.asarray(rewards, dtype=np.float64)
+
+
+def gain_reference(ious, rhos, gain_over: str = "best") -> tuple[np.ndarray, np.ndarray]:
+    """What each Continue's gain is measured against: IoUs and centre distances (T,) of one
+    trajectory -> (T - 1,) each, the max IoU / min distance so far (``best``) or the current
+    ones (``last``)."""
+    u, rho = np.asarray(ious, np.float64), np.asarray(rhos, np.float64)
+    if gain_over == "best":
+        return np.maximum.accumulate(u)[:-1], np.minimum.accumulate(rho)[:-1]
+    return u[:-1], rho[:-1]
 
 
 def continue_reward(u_max, u_next, rho_min, rho_next, cost, delta_rho: bool = True) -> np.ndarray:

@@ -204,10 +204,13 @@ def _epoch_rows(n_total: int, seed: int, epoch: int, ctx: DistContext) -> torch.
     return perm[ctx.rank::ctx.world_size][:per_rank]
 
 
+VIEW_TARGETS = ("oracle", "gain")
+
+
 def train_sft(cfg: SFTConfig, ctx: DistContext | None = None, progress: bool = True) -> Path:
     """Train (or resume) one SFT run; returns the run folder."""
-    if cfg.view_target not in ("oracle", "gain"):
-        raise UserError(f"--view-target must be oracle or gain, not {cfg.view_target!r}")
+    if cfg.view_target not in VIEW_TARGETS:
+        raise UserError(f"--view-target must be {' or '.join(VIEW_TARGETS)}, not {cfg.view_target!r}")
     if not cfg.view_tau > 0:
         raise UserError(f"--view-tau must be > 0, not {cfg.view_tau}")
     ctx = ctx or init_distributed()
