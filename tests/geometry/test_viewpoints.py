@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from activegeo.geometry.viewpoints import SatelliteFrame, ViewpointGrid
+from activegeo.geometry.viewpoints import SatelliteFrame, ViewpointGrid, look_at
 
 
 def test_ids_follow_university1652_rings():
@@ -37,6 +37,18 @@ def test_every_camera_sees_the_centre_in_the_middle():
     pose = g.pose(1)
     uv, _ = pose.project(np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 10.0]]), 64)
     assert uv[1, 1] < uv[0, 1]
+
+
+def test_pose_is_computed_once_and_read_only():
+    grid = ViewpointGrid()
+    pose = grid.pose(20)
+    assert grid.pose(np.int64(20)) is pose  # numpy ids (from a tensor) hit the same entry
+    fresh = look_at(grid.camera_position(20), np.zeros(3), grid.fov_deg)
+    assert np.array_equal(pose.position, fresh.position) and np.array_equal(pose.rotation, fresh.rotation)
+    with pytest.raises(ValueError):
+        pose.rotation[0, 0] = 1.0  # shared by every caller: nobody may change it
+    other = ViewpointGrid(distance_m=50.0).pose(20)
+    assert not np.allclose(other.position, pose.position)
 
 
 def test_angles_between_views():

@@ -9,6 +9,7 @@ World frame: x east, y north, z up, metres, origin at the scene centre on the gr
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 
@@ -62,7 +63,9 @@ class ViewpointGrid:
         return np.array([horiz * math.sin(az), horiz * math.cos(az), self.distance_m * math.sin(el)])
 
     def pose(self, view_id: int) -> CameraPose:
-        return look_at(self.camera_position(view_id), np.zeros(3), self.fov_deg)
+        """The camera of ``view_id``; computed once per grid and id (the pose prior asks for it
+        per prompt and step), its arrays read-only."""
+        return _pose(self, int(view_id))
 
     def poses(self) -> list[CameraPose]:
         return [self.pose(v) for v in range(1, self.num_views + 1)]
@@ -107,6 +110,14 @@ def look_at(position: np.ndarray, target: np.ndarray, fov_deg: float) -> CameraP
     right = right / np.linalg.norm(right)
     down = np.cross(forward, right)
     return CameraPose(np.asarray(position, float), np.stack([right, down, forward]), fov_deg)
+
+
+@functools.lru_cache(maxsize=4096)
+def _pose(grid: ViewpointGrid, view_id: int) -> CameraPose:
+    pose = look_at(grid.camera_position(view_id), np.zeros(3), grid.fov_deg)
+    pose.position.setflags(write=False)
+    pose.rotation.setflags(write=False)
+    return pose
 
 
 @dataclass(frozen=True)

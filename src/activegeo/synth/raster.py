@@ -4,14 +4,12 @@ with the same number of sides; and the per-target pixels of the stacked id buffe
 
 from __future__ import annotations
 
-import functools
 import math
 from dataclasses import dataclass
 
 import numpy as np
 from PIL import Image, ImageDraw
 
-from activegeo.geometry.viewpoints import ViewpointGrid
 from activegeo.synth.scene import COLOURS, Scene
 
 TEXTURE_SPAN = 2.5           # ground texture side, in satellite extents
@@ -126,12 +124,6 @@ def sky_polygon(zrow: np.ndarray, px: int) -> list[float]:
             out += [corners[i][0] + t * (corners[j][0] - corners[i][0]),
                     corners[i][1] + t * (corners[j][1] - corners[i][1])]
     return out
-
-
-@functools.lru_cache(maxsize=8)
-def view_poses(grid: ViewpointGrid) -> tuple:
-    """Camera poses of a grid, computed once per process."""
-    return tuple(grid.poses())
 
 
 def group_polygons(g: PrismGroup, uvf: np.ndarray, n_verts: int, face_vis: np.ndarray,

@@ -37,7 +37,6 @@ from activegeo.synth.raster import (
     sky_polygon,
     target_pixels,
     view_polygons,
-    view_poses,
 )
 from activegeo.synth.scene import Scene
 
@@ -133,7 +132,7 @@ def render_scene(scene: Scene, uav_px: int = 128, sat_px: int = 128,
     ground_rgb = GROUND[scene.config.ground]
     sky_ink = INK(SKY)
 
-    poses = view_poses(grid)
+    poses = grid.poses()
     pos = np.stack([p.position for p in poses])                 # (M, 3)
     rot = np.stack([p.rotation for p in poses])                 # (M, 3, 3)
     cam = np.einsum("mij,mnj->mni", rot, geo.verts[None] - pos[:, None])   # (M, N, 3)   # (M, N, 3)
