@@ -149,7 +149,7 @@ REID_MIN_VISIBILITY = 0.15
 _TINY_MODEL = {"d": 32, "ffn": 64, "num_queries": 4, "decoder_layers": 1, "cnn_widths": [8, 16, 32]}
 _DEMO = {
     "single": LocalizerTrainConfig(steps=3500, batch_size=32, lr=1e-3, warmup=150, checkpoint_every=250),
-    "multiview": LocalizerTrainConfig(stage="multiview", steps=1500, batch_size=32, lr=2e-4, warmup=50,
+    "multiview": LocalizerTrainConfig(stage="multiview", steps=3000, batch_size=32, lr=2e-4, warmup=50,
                                       checkpoint_every=250, max_scenes=600),
     "baseline": LocalizerTrainConfig(steps=1500, batch_size=32, lr=5e-4, warmup=150, checkpoint_every=250),
 }
