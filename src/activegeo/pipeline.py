@@ -302,7 +302,7 @@ class Workspace:
 # --- the demo --------------------------------------------------------------------------
 DEMO_LAMBDA = 0.01
 # evaluation episodes per split (a seeded subset shared by every row; None = all): demo's test
-# split has ~5,400 episodes and the oracle's look-ahead alone would take ~10 of its 30 minutes
+# split has 13,546 episodes, and the oracle's look-ahead over all of them alone would take ~10 minutes
 EVAL_EPISODES = {"demo": {"test": 2000}}
 
 
