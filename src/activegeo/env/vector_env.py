@@ -175,10 +175,9 @@ class ActiveGeoVectorEnv(VectorEnv):
         if len(rows) == 0:
             return np.zeros(0)
         recs = [self._batch.records[r] for r in rows]
-        # (R, 2): IoU and centre distance the last Continue's gain is measured against
-        refs = np.array([[ref[-1] for ref in gain_reference(r.ious, r.rhos, self.reward_cfg.gain_over)]
-                         for r in recs])
-        u_max, rho_min = refs[:, 0], refs[:, 1]
+        # the IoU and centre distance each row's last Continue is measured against
+        refs = [gain_reference(r.ious, r.rhos, self.reward_cfg.gain_over) for r in recs]
+        u_max, rho_min = np.array([u[-1] for u, _ in refs]), np.array([rho[-1] for _, rho in refs])
         cost = np.full(len(recs), self.reward_cfg.lam)
         if self.reward_cfg.lam_move:
             prev, new = np.array([r.views[-2:] for r in recs]).T
