@@ -33,8 +33,8 @@ def test_demo_writes_every_stage_metrics_and_report(demo_dir):
     passive = json.loads((demo_dir / "eval" / "test-PBL-passive" / "metrics.json").read_text())
     assert passive["avg_views"] == 1.0 and passive["split"] == "test" and passive["prompt"] == "P+B+L"
     summary = json.loads((demo_dir / "summary.json").read_text())
-    # the stages read the training images again: the process's store decoded each once
-    assert summary["images"]["decoded"] > 0 and summary["images"]["from_memory"] > summary["images"]["decoded"]
+    # every process (the training runs each have their own) decoded images and read some again
+    assert summary["images"]["decoded"] > 0 and summary["images"]["from_memory"] > 0
     assert len(summary["rows"]) == 14  # 7 rows (passive, multi-view at 1 view, fixed 2, random, SFT, GRPO, oracle) x 2 splits
     assert (demo_dir / "report" / "index.html").is_file()
     assert (demo_dir / "table.md").read_text().strip() == format_table(summary["rows"])
@@ -156,3 +156,16 @@ def test_a_trainer_refuses_to_continue_a_run_made_with_other_settings(demo_dir, 
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1
     assert "other settings (lr 0.001 -> 0.002" in err[0]
+
+
+def test_a_fresh_process_returns_the_result_and_the_one_line_error():
+    from activegeo.data.dataset import GeoDataset
+    from activegeo.pipeline import run_in_fresh_process
+    from activegeo.utils.errors import UserError
+
+    assert run_in_fresh_process(divmod, 17, 5) == (3, 2)
+    with pytest.raises(UserError) as here:
+        GeoDataset("/no/such/dataset", "train")
+    with pytest.raises(UserError) as there:
+        run_in_fresh_process(GeoDataset, "/no/such/dataset", "train")
+    assert str(there.value) == str(here.value) == "/no/such/dataset: dataset folder does not exist"

@@ -18,9 +18,11 @@ one stopped (trainers resume from their latest checkpoint).
 from __future__ import annotations
 
 import dataclasses
+import multiprocessing
 import shutil
 import time
 from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -74,6 +76,34 @@ def merge_reid(cfg, stage: str):
     """Localizer settings ``cfg`` of ``stage`` with :data:`REID_SETTINGS` merged in."""
     extra = REID_SETTINGS.get(stage, {})
     return dataclasses.replace(cfg, **{**extra, "model": {**cfg.model, **extra.get("model", {})}})
+
+
+def run_in_fresh_process(fn: Callable, *args, **kwargs):
+    """``fn(*args, **kwargs)`` in a fresh (spawned) Python process: its result, or its exception
+    raised here (a :class:`UserError` keeps its one-line message).  ``fn`` and its arguments
+    must pickle (module-level functions, config dataclasses).
+
+    The workspace trains every run this way.  Measured on the demo (2 threads, this 2-core
+    machine): a stage-1 step took 0.20-0.22 s in the process that had just trained the
+    encoder and the base, 0.15-0.16 s in a fresh one, and the evaluations after them ran ~10%
+    slower; not from garbage collection, memory held, a fragmented heap or the progress bars
+    (each measured, README "Time").  A fresh process costs a second or two to start and
+    decodes its own images: its decodes and reads from memory join this process's counts
+    (``DECODED.misses`` / ``hits``, what the demo's ``summary.json`` reports)."""
+    from activegeo.data.image_cache import DECODED
+
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        result, misses, hits = pool.submit(_counting_reads, fn, args, kwargs).result()
+    DECODED.misses += misses
+    DECODED.hits += hits
+    return result
+
+
+def _counting_reads(fn: Callable, args: tuple, kwargs: dict):
+    """In the fresh process: (``fn(*args, **kwargs)``, images decoded, images read from memory)."""
+    from activegeo.data.image_cache import DECODED
+
+    return fn(*args, **kwargs), DECODED.misses, DECODED.hits
 
 
 def run_done(run: Path) -> bool:
@@ -148,7 +178,7 @@ class Workspace:
 
         run = Path(cfg.out)
         done = self._matches(what, run, run_key(cfg)) and run_done(run)
-        self.log.run(what, done, lambda: train(cfg, progress=self.progress))
+        self.log.run(what, done, lambda: run_in_fresh_process(train, cfg, progress=self.progress))
         return run
 
     # --- steps -------------------------------------------------------------------------
