@@ -1,9 +1,10 @@
 """Decoded images shared by every dataset reader of one process (ours).
 
-The demo's stages each open the training split anew (encoder, base, multi-view, oracle,
-GRPO) and read the same ~110k drone views and 2k satellites; decoding a 64-px PNG takes
-~0.6 ms, and the demo's process reads an image already decoded ~316k times (its
-``summary.json`` counts them): about 3 minutes of decoding saved.
+A training stage reads the same images many times (the base's 3,500 steps of 32 samples
+come back to the same ~110k drone views and 2k satellites; stage 1's trajectories and the
+encoder's pairs too); decoding a 64-px PNG takes 0.2-0.6 ms.  The demo's processes (each
+training run has its own, ``pipeline.run_in_fresh_process``) decode 192k images and read one
+already decoded 246k times (its ``summary.json`` counts them).
 :data:`DECODED` keeps each decoded image once per process, keyed by the file's path, size and
 inode, modification and change times (a file rewritten or replaced is decoded again; only an
 in-place rewrite to the same size within one tick of the file system's clock would go unseen)
