@@ -85,7 +85,7 @@ def run_in_fresh_process(fn: Callable, *args, **kwargs):
 
     The workspace trains every run this way.  Measured on the demo (2 threads, this 2-core
     machine): a stage-1 step took 0.20-0.22 s in the process that had just trained the
-    encoder and the base, 0.15-0.16 s in a fresh one, and the evaluations after them ran ~10%
+    encoder and the base, 0.15-0.16 s in a fresh one, and the evaluations after them ran ~12%
     slower; not from garbage collection, memory held, a fragmented heap or the progress bars
     (each measured, README "Time").  A fresh process costs a second or two to start and
     decodes its own images: its decodes and reads from memory join this process's counts
