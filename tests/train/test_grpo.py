@@ -50,7 +50,7 @@ def test_a_few_iterations_log_finite_values_and_clipping_acts(tiny_dataset, tiny
     assert rows[-1]["losses/approx_kl"] > 0
     m = json.loads((out / "metrics.json").read_text())
     assert [h["step"] for h in m["history"]] == [2, 4]
-    assert m["selected_step"] == select_entry(m["history"], m["sft_val"]["avg_views"])["step"]
+    assert m["selected_step"] == select_entry(m["history"], m["sft_val"]["avg_views"], cfg.lam, cfg.lam_move)["step"]
     assert latest_checkpoint(out)[1]["done"]
     trained, _ = load_trained_policy(out)
     sft, _ = load_trained_policy(sft_run)
@@ -110,6 +110,16 @@ def test_selection_keeps_views_at_most_the_sft_policys():
                {"step": 30, "miou": 0.37, "avg_views": 1.4}]
     assert select_entry(history, sft_views=1.8)["step"] == 20
     assert select_entry(history, sft_views=1.0)["step"] == 30  # none qualifies: fewest views
+
+
+def test_selection_charges_the_runs_view_cost():
+    history = [{"step": 10, "miou": 0.624, "avg_views": 1.73}, {"step": 60, "miou": 0.620, "avg_views": 1.17}]
+    assert select_entry(history, sft_views=2.0, lam=0.0)["step"] == 10  # the best mIoU
+    # 0.624 - 0.01 * 0.73 = 0.6167 against 0.620 - 0.01 * 0.17 = 0.6183
+    assert select_entry(history, sft_views=2.0, lam=0.01)["step"] == 60
+    assert select_entry(history, sft_views=2.0, lam=0.01)["miou"] == 0.620  # the entry itself, not its score
+    moved = [{**h, "avg_flown_deg": d} for h, d in zip(history, (10.0, 40.0), strict=True)]
+    assert select_entry(moved, sft_views=2.0, lam=0.01, lam_move=1e-4)["step"] == 10  # 0.6157 against 0.6143
 
 
 @pytest.mark.skipif(not Path(TORCHRUN).exists(), reason="torchrun not installed")

@@ -18,9 +18,11 @@ the first, whose ratio is exactly 1), ``charts/avg_views``.
 
 Every ``val_every`` iterations (and at the end) a checkpoint is published (``--resume``
 continues from it) and the greedy policy runs closed-loop on ``val``.  Selection rule
-(``<run>/best``): among the evaluated GRPO checkpoints whose val avg views is at most the
-SFT policy's (measured on the same val episodes before training), the best val mIoU (ties
--> fewer views); when none qualifies, the one with the fewest views (ties -> higher mIoU).
+(``<run>/best``, ours): among the evaluated GRPO checkpoints whose val avg views is at most the
+SFT policy's (measured on the same val episodes before training), the best val return the
+run's costs define, mIoU - lam * (avg views - 1) - lam_move * avg degrees flown (ties -> fewer
+views; at lam = 0 the best mIoU); when none qualifies, the one with the fewest views (ties ->
+higher mIoU).
 """
 
 from __future__ import annotations
@@ -128,11 +130,13 @@ class GRPOConfig:
     resume: bool = False
 
 
-# demo lr 1e-3 (not the paper's 1e-5): so that the update passes move ratios past the clip
+# demo: the paper's lr 1e-5.  At 1e-3 (the demo's rate before) every seed's policy learned to
+# stop at once within ~8 iterations (1.00-1.01 views on test), giving back what SFT's views won;
+# at 1e-5 it sheds views gradually and the val rule keeps SFT's mIoU at fewer views (README)
 PRESETS: dict[str, GRPOConfig] = {
     "tiny": GRPOConfig(epochs=1, group=4, episodes_per_batch=2, max_episodes=8, lr=3e-3, val_every=2,
                        val_max_episodes=8),
-    "demo": GRPOConfig(epochs=2, group=32, episodes_per_batch=8, max_episodes=240, lr=1e-3, val_every=10,
+    "demo": GRPOConfig(epochs=2, group=32, episodes_per_batch=8, max_episodes=240, val_every=10,
                        val_max_episodes=300),
     "paper": GRPOConfig(epochs=2, group=32, episodes_per_batch=8, lr=1e-5, val_every=50),
 }
@@ -229,12 +233,16 @@ def update(policy: ActionPolicy, ref: ActionPolicy, batch: dict, cfg: GRPOConfig
             "charts/clipfrac": float(np.mean([p["clip_frac"] for p in later]))}
 
 
-def select_entry(history: list[dict], sft_views: float) -> dict:
-    """GRPO's rule (module docstring): best val mIoU among checkpoints with avg views <= the
-    SFT policy's; when none qualifies, the fewest views."""
+def select_entry(history: list[dict], sft_views: float, lam: float = 0.0, lam_move: float = 0.0) -> dict:
+    """GRPO's rule (module docstring): the best val return mIoU - lam * (views - 1) - lam_move *
+    degrees flown among checkpoints with avg views <= the SFT policy's; when none qualifies, the
+    fewest views.  Selecting on the cost the run trades, not on mIoU alone: a checkpoint that
+    keeps a view worth less than lam would otherwise win on 300 val episodes' noise."""
     eligible = [h for h in history if h["avg_views"] <= sft_views + 1e-9]
     if eligible:
-        return best_entry(eligible)
+        scored = [{**h, "miou": h["miou"] - lam * (h["avg_views"] - 1) - lam_move * h.get("avg_flown_deg", 0.0)}
+                  for h in eligible]
+        return eligible[scored.index(best_entry(scored))]
     return min(history, key=lambda h: (h["avg_views"], -h["miou"], h["step"]))
 
 
@@ -329,7 +337,8 @@ def train_grpo(cfg: GRPOConfig, ctx: DistContext | None = None, progress: bool =
 def _save(run: Path, policy, opt, sched, history, sft_val, cfg: GRPOConfig, step: int, total: int,
           ctx: DistContext) -> None:
     if ctx.is_main:
-        record_selection(run, policy, history, select_entry(history, sft_val["avg_views"]), "sft+grpo",
+        record_selection(run, policy, history, select_entry(history, sft_val["avg_views"], cfg.lam, cfg.lam_move),
+                         "sft+grpo",
                          cfg.val_prompt, extra={"sft_val": sft_val})
         folder = checkpoint_dir(run, step)
         policy.save(folder, extra={"iteration": step, "val": history[-1]})

@@ -137,10 +137,11 @@ def closed_loop(loc, tok, ds: GeoDataset, episodes: list[Episode], policy: Actio
                 cache: FeatureCache, ctx: DistContext, batch_size: int = 256, precision: str = "fp32",
                 pose_prior: bool = False, epipolar: bool = False, view_tracks: float = 0.0) -> dict:
     """Greedy ``policy`` through :func:`activegeo.eval.run.evaluate` on ``episodes`` ->
-    ``{episodes, miou, acc25, acc50, avg_views}``; under torchrun each rank runs every
+    ``{episodes, miou, acc25, acc50, avg_views}`` and ``avg_flown_deg`` when the dataset knows
+    its viewpoint grid (what GRPO's ``lam_move`` charges); under torchrun each rank runs every
     world_size-th episode and the sums are all-reduced."""
     mine = episodes[ctx.rank::ctx.world_size]
-    keys = ("miou", "acc25", "acc50", "avg_views")
+    keys = ("miou", "acc25", "acc50", "avg_views") + (("avg_flown_deg",) if ds.grid is not None else ())
     sums = torch.zeros(len(keys) + 1, dtype=torch.float64)
     if mine:
         was_training = policy.training
