@@ -337,9 +337,8 @@ def train_grpo(cfg: GRPOConfig, ctx: DistContext | None = None, progress: bool =
 def _save(run: Path, policy, opt, sched, history, sft_val, cfg: GRPOConfig, step: int, total: int,
           ctx: DistContext) -> None:
     if ctx.is_main:
-        record_selection(run, policy, history, select_entry(history, sft_val["avg_views"], cfg.lam, cfg.lam_move),
-                         "sft+grpo",
-                         cfg.val_prompt, extra={"sft_val": sft_val})
+        best = select_entry(history, sft_val["avg_views"], cfg.lam, cfg.lam_move)
+        record_selection(run, policy, history, best, "sft+grpo", cfg.val_prompt, extra={"sft_val": sft_val})
         folder = checkpoint_dir(run, step)
         policy.save(folder, extra={"iteration": step, "val": history[-1]})
         save_training_state(folder, step, opt, sched, extra={"history": history, "sft_val": sft_val})
