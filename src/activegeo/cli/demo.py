@@ -14,7 +14,7 @@ def register(subparsers) -> None:
         description="Build the data (if missing), train the single-view base, the multi-view "
         "localizer, the oracle trajectories, SFT and GRPO, evaluate on test (P+B+L) and "
         "zero-shot (P+B), write OUT/report/index.html and print the table. A rerun continues "
-        "where it stopped. About 32 minutes for --preset demo on 2 CPU cores (the machine varies by about a third); seconds for tiny.",
+        "where it stopped. 32 to 36 minutes for --preset demo on 2 CPU cores, depending on the hour; seconds for tiny.",
     )
     p.add_argument("--out", default="runs/demo", help="demo folder (default: runs/demo)")
     p.add_argument("--preset", default="demo", help="tiny, demo, paper or large")
