@@ -240,9 +240,8 @@ def select_entry(history: list[dict], sft_views: float, lam: float = 0.0, lam_mo
     keeps a view worth less than lam would otherwise win on 300 val episodes' noise."""
     eligible = [h for h in history if h["avg_views"] <= sft_views + 1e-9]
     if eligible:
-        scored = [{**h, "miou": h["miou"] - lam * (h["avg_views"] - 1) - lam_move * h.get("avg_flown_deg", 0.0)}
-                  for h in eligible]
-        return eligible[scored.index(best_entry(scored))]
+        return best_entry(eligible, lambda h: h["miou"] - lam * (h["avg_views"] - 1)
+                          - lam_move * h.get("avg_flown_deg", 0.0))
     return min(history, key=lambda h: (h["avg_views"], -h["miou"], h["step"]))
 
 

@@ -20,6 +20,7 @@ from __future__ import annotations
 import copy
 import os
 import shutil
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -158,9 +159,10 @@ def closed_loop(loc, tok, ds: GeoDataset, episodes: list[Episode], policy: Actio
     return {"episodes": int(n), **{k: float(v / n) for k, v in zip(keys, sums[:-1].tolist(), strict=True)}}
 
 
-def best_entry(history: list[dict]) -> dict:
-    """SFT's rule: the highest val mIoU; ties (to 1e-9) go to fewer views, then the earlier."""
-    return max(history, key=lambda h: (round(h["miou"], 9), -h["avg_views"], -h["step"]))
+def best_entry(history: list[dict], score: Callable[[dict], float] = lambda h: h["miou"]) -> dict:
+    """SFT's rule: the highest val ``score`` (mIoU; GRPO's charges its views); ties (to 1e-9)
+    go to fewer views, then the earlier."""
+    return max(history, key=lambda h: (round(score(h), 9), -h["avg_views"], -h["step"]))
 
 
 def record_selection(run: Path, policy: ActionPolicy, history: list[dict], best: dict, name: str,
