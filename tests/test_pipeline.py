@@ -33,8 +33,10 @@ def test_demo_writes_every_stage_metrics_and_report(demo_dir):
     passive = json.loads((demo_dir / "eval" / "test-PBL-passive" / "metrics.json").read_text())
     assert passive["avg_views"] == 1.0 and passive["split"] == "test" and passive["prompt"] == "P+B+L"
     summary = json.loads((demo_dir / "summary.json").read_text())
-    # every process (the training runs each have their own) decoded images and read some again
-    assert summary["images"]["decoded"] > 0 and summary["images"]["from_memory"] > 0
+    # the data build stored every image's pixels: the processes (each training run has its
+    # own) read them from that store, none decoded one, and each read some again from memory
+    images = summary["images"]
+    assert images["decoded"] == 0 and images["from_disk"] > 0 and images["from_memory"] > 0
     assert len(summary["rows"]) == 14  # 7 rows (passive, multi-view at 1 view, fixed 2, random, SFT, GRPO, oracle) x 2 splits
     assert (demo_dir / "report" / "index.html").is_file()
     assert (demo_dir / "table.md").read_text().strip() == format_table(summary["rows"])

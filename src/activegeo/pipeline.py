@@ -88,22 +88,25 @@ def run_in_fresh_process(fn: Callable, *args, **kwargs):
     encoder and the base, 0.15-0.16 s in a fresh one, and the evaluations after them ran ~12%
     slower; not from garbage collection, memory held, a fragmented heap or the progress bars
     (each measured, README "Time").  A fresh process costs a second or two to start and
-    decodes its own images: its decodes and reads from memory join this process's counts
-    (``DECODED.misses`` / ``hits``, what the demo's ``summary.json`` reports)."""
+    reads its own images (from the dataset's pixel store where it has one): its counts join
+    this process's (``DECODED.misses`` / ``from_disk`` / ``hits``, what the demo's
+    ``summary.json`` reports)."""
     from activegeo.data.image_cache import DECODED
 
     with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
-        result, misses, hits = pool.submit(_counting_reads, fn, args, kwargs).result()
+        result, misses, from_disk, hits = pool.submit(_counting_reads, fn, args, kwargs).result()
     DECODED.misses += misses
+    DECODED.from_disk += from_disk
     DECODED.hits += hits
     return result
 
 
 def _counting_reads(fn: Callable, args: tuple, kwargs: dict):
-    """In the fresh process: (``fn(*args, **kwargs)``, images decoded, images read from memory)."""
+    """In the fresh process: (``fn(*args, **kwargs)``, images not in memory, of those read from
+    a pixel store, images read from memory)."""
     from activegeo.data.image_cache import DECODED
 
-    return fn(*args, **kwargs), DECODED.misses, DECODED.hits
+    return fn(*args, **kwargs), DECODED.misses, DECODED.from_disk, DECODED.hits
 
 
 def run_done(run: Path) -> bool:

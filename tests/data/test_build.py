@@ -9,13 +9,14 @@ import numpy as np
 
 import activegeo
 from activegeo.data.build import RECORD_DIR, build_dataset
+from activegeo.data.pixel_store import STORE_DIR
 from activegeo.synth.presets import get_preset
 from activegeo.utils.io import read_json, read_jsonl, sha256_file
 
 
 def _files(root: Path) -> dict[str, bytes]:
     return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*"))
-            if p.is_file() and RECORD_DIR not in p.parts}
+            if p.is_file() and RECORD_DIR not in p.parts and STORE_DIR not in p.parts}
 
 
 def test_layout_manifest_and_episode_rules(tiny_dataset):

@@ -20,6 +20,7 @@ from PIL import Image
 from safetensors.torch import load_file
 
 from activegeo.data.dataset import GeoDataset
+from activegeo.data.pixel_store import PixelStore
 from activegeo.models.checkpoint import latest_checkpoint, read_checkpoint
 from activegeo.utils.io import sha256_file
 
@@ -93,6 +94,9 @@ def _decodes(path: Path) -> None:
         load_file(str(path))
     elif suffix == ".pt":
         torch.load(path, map_location="cpu", weights_only=True)
+    elif suffix == ".rgb":  # a decoded-pixel store's entry: its header and its length agree
+        if PixelStore(path.parent.parent).get(path.stem) is None:
+            raise ValueError("not a whole pixel-store entry")
     else:
         raise AssertionError(f"unexpected file type {path}")
 

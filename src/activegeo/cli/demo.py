@@ -31,7 +31,7 @@ def _run(args: argparse.Namespace) -> int:
     from activegeo.utils.io import atomic_write_json, atomic_write_text
 
     t0 = time.time()
-    reads_before = DECODED.misses, DECODED.hits
+    reads_before = DECODED.misses, DECODED.from_disk, DECODED.hits
     out = Path(args.out)
     rows, log = run_demo(out, args.preset, args.seed, args.workers, progress=not args.no_progress)
     report = log.run("report", False, lambda: write_report(out))
@@ -40,9 +40,11 @@ def _run(args: argparse.Namespace) -> int:
     atomic_write_text(out / "table.md", table + "\n")
     atomic_write_json(out / "summary.json", {"preset": args.preset, "seed": args.seed,
                                              "seconds": round(elapsed, 1), "stages": log.lines,
-                                             # what the process's decoded-image store saved
-                                             "images": {"decoded": DECODED.misses - reads_before[0],
-                                                        "from_memory": DECODED.hits - reads_before[1]},
+                                             # what the decoded-image stores saved
+                                             "images": {"decoded": (DECODED.misses - reads_before[0]
+                                                                    - DECODED.from_disk + reads_before[1]),
+                                                        "from_disk": DECODED.from_disk - reads_before[1],
+                                                        "from_memory": DECODED.hits - reads_before[2]},
                                              "rows": [{k: r[k] for k in ("split", "prompt", "policy", "label", "episodes",
                                                                          "miou", "acc25", "acc50", "avg_views")}
                                                       for r in rows]})

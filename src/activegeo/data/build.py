@@ -6,7 +6,9 @@ files' checksums, annotation lines and episode candidates.  A scene counts as do
 when that record exists and every file still matches it, so an interrupted build (even by
 SIGKILL) resumes with the finished scenes and redoes the rest.  The split files and the
 manifest are written after all scenes, the manifest last.  Every byte depends only on the
-preset and the seed, never on the worker count.
+preset and the seed, never on the worker count.  Each image's pixels also go to the
+dataset's decoded-pixel store (:mod:`activegeo.data.pixel_store`), so that no reader has to
+decode it.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from activegeo.data.pixel_store import STORE_DIR, PixelStore
 from activegeo.geometry.boxes import cxcywh_to_xyxy, denormalize
 from activegeo.geometry.viewpoints import ViewpointGrid
 from activegeo.synth.presets import SPLITS, DatasetPreset, get_preset
@@ -110,13 +113,16 @@ def _build_scene(job: tuple) -> dict:
         return record
     scene = generate_scene(scene_seed, preset.generator_for(split))
     rendered = render_scene(scene, preset.uav_px, preset.sat_px)
-    files = {f"{split}/satellite/{name}/{name}.png": _png(rendered.satellite)}
+    images = {f"{split}/satellite/{name}/{name}.png": rendered.satellite}
     for v, img in enumerate(rendered.views, start=1):
-        files[f"{split}/drone/{name}/image-{v:02d}.png"] = _png(img)
+        images[f"{split}/drone/{name}/image-{v:02d}.png"] = img
+    pixels = PixelStore(root / STORE_DIR)
     checksums = {}
-    for rel, data in files.items():
+    for rel, img in images.items():
+        data = _png(img)
         atomic_write_bytes(root / rel, data)
         checksums[rel] = hashlib.sha256(data).hexdigest()
+        pixels.put(checksums[rel], np.asarray(img.convert("RGB")))  # what decoding the PNG gives
     annotations = []
     for t in rendered.targets:
         ann = {"scene": name, **t}
@@ -157,6 +163,7 @@ def build_dataset(preset: str | DatasetPreset, out: Path, workers: int = 2, seed
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "manifest.json").unlink(missing_ok=True)  # a stale manifest would claim completeness
+    (out / STORE_DIR).mkdir(exist_ok=True)  # the decoded pixels, for every later reader
     for tmp in out.rglob(".*.tmp"):  # left by a killed build (atomic writes never finished)
         tmp.unlink()
     jobs, scenes = [], {}

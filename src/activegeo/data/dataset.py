@@ -23,6 +23,7 @@ from activegeo.data.layout import (
     image_size,
     list_views,
 )
+from activegeo.data.pixel_store import PixelStore
 from activegeo.data.schema import (
     Episode,
     LineError,
@@ -73,6 +74,7 @@ class GeoDataset:
             raise UserError(f"split: {problem}", self.root)
         self.manifest = read_manifest(self.root)
         self.split_dir = self.root / split
+        self._pixels = PixelStore.of_dataset(self.root)
         if self.manifest is not None and split not in self.manifest["splits"]:
             have = ", ".join(self.manifest["splits"]) or "none"
             raise UserError(f"no split '{split}' in the manifest (have: {have})", self.root / "manifest.json")
@@ -338,11 +340,11 @@ class GeoDataset:
 
     def load_satellite(self, scene: str) -> np.ndarray:
         """-> read-only np.uint8 (S, S, 3) RGB."""
-        return DECODED.load(self.satellite_path(scene), self._sat_wh.get(scene))
+        return DECODED.load(self.satellite_path(scene), self._sat_wh.get(scene), self._pixels)
 
     def load_view(self, scene: str, view_id: int) -> np.ndarray:
         """-> read-only np.uint8 (U, U, 3) RGB of an available view."""
-        return DECODED.load(self.view_path(scene, view_id), self._uav_wh.get(scene))
+        return DECODED.load(self.view_path(scene, view_id), self._uav_wh.get(scene), self._pixels)
 
     def available_views(self, scene: str) -> np.ndarray:
         """-> np.bool_ (M,), index ``view_id - 1``; False = declared unavailable or no file."""

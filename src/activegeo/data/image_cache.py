@@ -4,7 +4,8 @@ A training stage reads the same images many times (the base's 3,500 steps of 32 
 come back to the same ~110k drone views and 2k satellites; stage 1's trajectories and the
 encoder's pairs too); decoding a 64-px PNG takes 0.2-0.6 ms.  The demo's processes (each
 training run has its own, ``pipeline.run_in_fresh_process``) decode 192k images and read one
-already decoded 246k times (its ``summary.json`` counts them).
+already decoded 246k times (its ``summary.json`` counts them).  Across processes, a dataset's
+:class:`~activegeo.data.pixel_store.PixelStore` keeps what one process decoded for the next.
 :data:`DECODED` keeps each decoded image once per process, keyed by the file's path, size and
 inode, modification and change times (a file rewritten or replaced is decoded again; only an
 in-place rewrite to the same size within one tick of the file system's clock would go unseen)
@@ -23,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from activegeo.data.layout import decode_image
+from activegeo.data.pixel_store import PixelStore
 
 DEFAULT_BUDGET_BYTES = 3 << 30
 """3 GiB: the demo's ~122k decoded images (every split) take ~1.5 GB."""
@@ -38,11 +40,15 @@ class DecodedImages:
         self.used_bytes = 0
         self.hits = 0
         self.misses = 0
+        self.from_disk = 0
+        """Of the misses, those read from a pixel store instead of decoded."""
         self._images: dict[tuple, np.ndarray] = {}
 
-    def load(self, path: Path, expected_wh: tuple[int, int] | None = None) -> np.ndarray:
+    def load(self, path: Path, expected_wh: tuple[int, int] | None = None,
+             pixels: PixelStore | None = None) -> np.ndarray:
         """:func:`~activegeo.data.layout.decode_image` of ``path``, decoded at most once while
-        the file is unchanged; a missing or corrupt file raises its UserError every time."""
+        the file is unchanged (and, given the dataset's ``pixels`` store, at most once over all
+        processes); a missing or corrupt file raises its UserError every time."""
         try:
             st = os.stat(path)
         except OSError:  # missing: decode_image says so in its own words
@@ -53,7 +59,11 @@ class DecodedImages:
             self.hits += 1
             return image
         self.misses += 1
-        image = decode_image(path, expected_wh)
+        if pixels is None:
+            image = decode_image(path, expected_wh)
+        else:
+            image, decoded = pixels.load(path, expected_wh)
+            self.from_disk += not decoded
         image.flags.writeable = False
         if self.used_bytes + image.nbytes <= self.budget_bytes:
             self._images[key] = image
@@ -63,7 +73,7 @@ class DecodedImages:
     def clear(self) -> None:
         """Drop every image (and the counts)."""
         self._images.clear()
-        self.used_bytes = self.hits = self.misses = 0
+        self.used_bytes = self.hits = self.misses = self.from_disk = 0
 
 
 DECODED = DecodedImages()

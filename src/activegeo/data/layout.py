@@ -4,6 +4,7 @@ leave the root, image files (found by stem, decoded whole) and the dataset's fin
 from __future__ import annotations
 
 import hashlib
+import io
 import os
 import re
 from pathlib import Path
@@ -99,12 +100,13 @@ def image_size(path: Path) -> tuple[int, int]:
         raise UserError("corrupt or unreadable image", path) from None
 
 
-def decode_image(path: Path, expected_wh: tuple[int, int] | None = None) -> np.ndarray:
-    """Decode an image file fully -> np.uint8 (H, W, 3) RGB; UserError if corrupt or truncated."""
-    if not path.is_file():
+def decode_image(path: Path, expected_wh: tuple[int, int] | None = None, data: bytes | None = None) -> np.ndarray:
+    """Decode an image file fully -> np.uint8 (H, W, 3) RGB; UserError if corrupt or truncated.
+    ``data``: the file's bytes, already read (errors still name ``path``)."""
+    if data is None and not path.is_file():
         raise UserError("image file is missing", path)
     try:
-        with Image.open(path) as im:
+        with Image.open(path if data is None else io.BytesIO(data)) as im:
             # the header's size, before decoding: a wrong (or absurd) size never gets decoded
             if expected_wh is not None and tuple(im.size) != tuple(expected_wh):
                 raise UserError(f"image is {im.size[0]}x{im.size[1]} px, expected "
