@@ -121,6 +121,11 @@ def test_the_pose_prior_benchmark_on_tiny_adds_band_rows_and_the_strata(tiny_dat
                         "--episodes", 30, "--by-ambiguity", "--threads", 1).stdout
     lines = out.splitlines()
     assert sum("band re-id tracks x 0.25" in line for line in lines) == 6  # 3 rows, then 3 strata rows
+    assert sum("GT cell tracks (8 m)" in line for line in lines) == 6
+    assert sum("band re-id cell tracks (8 m)" in line for line in lines) == 6
+    top1 = next(line for line in lines if line.startswith("band-restricted match, top-1 cell"))
+    shares = re.findall(r"view \d (\d\.\d+)", top1)
+    assert len(shares) == 3 and all(0.0 <= float(x) <= 1.0 for x in shares)
     head = next(i for i, line in enumerate(lines) if line.startswith("by ambiguity"))
     counts = [int(n) for n in re.findall(r"(?:unambiguous|resolvable|unresolvable) (\d+)", lines[head])]
     assert sum(counts) == 30
