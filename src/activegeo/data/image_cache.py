@@ -3,9 +3,10 @@
 A training stage reads the same images many times (the base's 3,500 steps of 32 samples
 come back to the same ~110k drone views and 2k satellites; stage 1's trajectories and the
 encoder's pairs too); decoding a 64-px PNG takes 0.2-0.6 ms.  The demo's processes (each
-training run has its own, ``pipeline.run_in_fresh_process``) decode 192k images and read one
-already decoded 246k times (its ``summary.json`` counts them).  Across processes, a dataset's
-:class:`~activegeo.data.pixel_store.PixelStore` keeps what one process decoded for the next.
+training run has its own, ``pipeline.run_in_fresh_process``) read 192k images that are not yet
+in their memory and read one from memory 246k times (its ``summary.json`` counts them); across
+processes, a dataset's :class:`~activegeo.data.pixel_store.PixelStore` holds the pixels, so
+that none of those 192k reads has to decode.
 :data:`DECODED` keeps each decoded image once per process, keyed by the file's path, size and
 inode, modification and change times (a file rewritten or replaced is decoded again; only an
 in-place rewrite to the same size within one tick of the file system's clock would go unseen)
