@@ -19,7 +19,9 @@ Probe pairs (target, view a, view b) with the target's visibility >= 0.5 in both
   feature at the target's cell among view b's (the satellite's) cells — the view-robust
   encoder's embeddings for a ``dual`` localizer, the image encoder's tokens without their
   positional encoding otherwise.
-Top-1 and within-one-cell accuracies against chance, and top-1 by azimuth gap.  The last
+Top-1 and within-one-cell accuracies against chance, top-1 by azimuth gap, and ``on target``:
+the share whose predicted cell lies on the target's own visible box (its centre inside the box
+grown by half a cell) — a miss of the point's cell that still finds the object.  The last
 line is the localizer's drone -> drone top-1 (with the band under ``--pose-prior``; the
 encoder's with ``--encoder`` alone).
 """
@@ -33,7 +35,8 @@ import torch
 
 from activegeo.data.dataset import GeoDataset
 from activegeo.data.samples import prompt_item
-from activegeo.eval.reid import nearest_neighbour_cells, probe_pairs, score
+from activegeo.eval.reid import nearest_neighbour_cells, on_box, probe_pairs, score
+from activegeo.geometry.boxes import cxcywh_to_xyxy, denormalize
 from activegeo.geometry.pose_prior import pose_prior_for
 from activegeo.models.checkpoint import load_trained_localizer
 from activegeo.models.feature_cache import images_to_tensor
@@ -119,20 +122,26 @@ def main() -> None:
     print(f"{len(pairs)} probe pairs from {args.split} ({len(ds.scenes)} scenes), prompt {args.prompt}; "
           f"drone grid {side_v}x{side_v}, satellite grid {side_s}x{side_s}")
     print(f"{'probe':<28}{'top-1':>8}{'within 1':>10}{'chance':>9}{'chance w1':>11}"
-          f"{'0-60°':>8}{'60-120°':>9}{'120-180°':>10}")
-    rows = [("localizer Attn_mv (d->d)", "attn", truth_b, side_v),
-            ("localizer Attn_mv + band", "attn_band", truth_b, side_v),
-            ("epipolar band alone", "band", truth_b, side_v),
-            ("localizer sat heat map", "heat", truth_s, side_s),
-            ("features NN drone->drone", "nn_dd", truth_b, side_v),
-            ("features NN drone->sat", "nn_ds", truth_s, side_s)]
-    rows = [(name, preds[key], truth, side) for name, key, truth, side in rows if key in preds]
-    for name, pred, truth, side in rows:
+          f"{'0-60°':>8}{'60-120°':>9}{'120-180°':>10}{'on target':>11}")
+    # the target's visible box in view b (xyxy UAV px) and on the satellite (xyxy satellite px)
+    boxes_b = np.array([denormalize(cxcywh_to_xyxy(np.asarray(ds.target(p.scene, p.target).views[p.view_b - 1], float)),
+                                    uav_px, uav_px) for p in pairs])
+    boxes_s = np.array([ds.target(p.scene, p.target).sat_box for p in pairs])
+    drone, satellite = (truth_b, side_v, boxes_b, uav_px), (truth_s, side_s, boxes_s, sat_px)
+    rows = [("localizer Attn_mv (d->d)", "attn", drone),
+            ("localizer Attn_mv + band", "attn_band", drone),
+            ("epipolar band alone", "band", drone),
+            ("localizer sat heat map", "heat", satellite),
+            ("features NN drone->drone", "nn_dd", drone),
+            ("features NN drone->sat", "nn_ds", satellite)]
+    rows = [(name, preds[key], *where) for name, key, where in rows if key in preds]
+    for name, pred, truth, side, boxes, px in rows:
         s = score(pred, truth, side)
         by_gap = [np.mean(pred[m] == truth[m]) if m.any() else float("nan")
                   for m in ((gaps < 60), (gaps >= 60) & (gaps < 120), (gaps >= 120))]
+        target = on_box(pred, boxes, px, side).mean()
         print(f"{name:<28}{s['top1']:>8.3f}{s['within1']:>10.3f}{s['chance_top1']:>9.3f}"
-              f"{s['chance_within1']:>11.3f}{by_gap[0]:>8.3f}{by_gap[1]:>9.3f}{by_gap[2]:>10.3f}")
+              f"{s['chance_within1']:>11.3f}{by_gap[0]:>8.3f}{by_gap[1]:>9.3f}{by_gap[2]:>10.3f}{target:>11.3f}")
     same = float(np.mean(np.array([p.cell_a for p in pairs]) == truth_b))
     print(f"reference: 'the same cell as in view a' scores {same:.3f}")
     if loc is not None:

@@ -71,6 +71,17 @@ def chance_near(side: int) -> float:
     return float(np.mean(counts) ** 2 / side**2)
 
 
+def on_box(pred: np.ndarray, boxes: np.ndarray, px: int, side: int, margin_cells: float = 0.5) -> np.ndarray:
+    """Row-major cells (B,) of a ``side`` x ``side`` grid over a ``px``-side image, boxes (B, 4)
+    xyxy pixels (NaN = none) -> (B,) bool: the cell's centre lies inside its box grown by
+    ``margin_cells`` cells on every side (the cell overlaps the object, not only its point)."""
+    cell = px / side
+    cx, cy = (pred % side + 0.5) * cell, (pred // side + 0.5) * cell
+    m = margin_cells * cell
+    b = np.asarray(boxes, float).reshape(-1, 4)
+    return (cx >= b[:, 0] - m) & (cx <= b[:, 2] + m) & (cy >= b[:, 1] - m) & (cy <= b[:, 3] + m)
+
+
 def score(pred: np.ndarray, truth: np.ndarray, side: int) -> dict:
     """{top1, within1, chance_top1, chance_within1} of predicted vs true cells."""
     return {"top1": float(np.mean(pred == truth)), "within1": float(np.mean(near(pred, truth, side))),
