@@ -19,9 +19,7 @@ and then the H x W x 3 uint8 RGB pixels, row-major.
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
-import os
 import struct
 from pathlib import Path
 
@@ -29,6 +27,7 @@ import numpy as np
 
 from activegeo.data.layout import decode_image
 from activegeo.utils.errors import UserError
+from activegeo.utils.io import atomic_write_bytes
 
 STORE_DIR = ".pixels"
 _HEADER = struct.Struct("<II")
@@ -40,7 +39,6 @@ class PixelStore:
     def __init__(self, folder: str | Path):
         self.folder = Path(folder)
         self.writable = True
-        self._made: set[Path] = set()  # entry folders known to exist
 
     @classmethod
     def of_dataset(cls, root: str | Path) -> PixelStore | None:
@@ -69,22 +67,11 @@ class PixelStore:
         turns the store off for this process (readers decode as they would without it)."""
         if not self.writable:
             return
-        entry = self._entry(digest)
-        # a temp file, then a rename, as utils.io's atomic writes, in fewer system calls: the
-        # data build writes ~143k entries for the demo, and the general path took ~0.4 ms each
-        tmp = entry.parent / f".{entry.name}.{os.getpid()}.tmp"
         try:
-            if entry.parent not in self._made:
-                entry.parent.mkdir(parents=True, exist_ok=True)
-                self._made.add(entry.parent)
-            with open(tmp, "wb") as f:
-                f.write(_HEADER.pack(*image.shape[:2]))
-                f.write(np.ascontiguousarray(image).data)
-            os.replace(tmp, entry)
+            atomic_write_bytes(self._entry(digest),
+                               _HEADER.pack(*image.shape[:2]) + np.ascontiguousarray(image).tobytes())
         except OSError:
             self.writable = False
-            with contextlib.suppress(OSError):
-                tmp.unlink()
 
     def load(self, path: Path, expected_wh: tuple[int, int] | None = None) -> tuple[np.ndarray, bool]:
         """The pixels of image file ``path`` -> (np.uint8 (H, W, 3), whether it was decoded);
