@@ -31,20 +31,19 @@ def _run(args: argparse.Namespace) -> int:
     from activegeo.utils.io import atomic_write_json, atomic_write_text
 
     t0 = time.time()
-    reads_before = DECODED.misses, DECODED.from_disk, DECODED.hits
+    before = DECODED.misses, DECODED.from_disk, DECODED.hits
     out = Path(args.out)
     rows, log = run_demo(out, args.preset, args.seed, args.workers, progress=not args.no_progress)
     report = log.run("report", False, lambda: write_report(out))
     table = format_table(rows)
     elapsed = time.time() - t0
+    misses, from_disk, hits = DECODED.misses - before[0], DECODED.from_disk - before[1], DECODED.hits - before[2]
     atomic_write_text(out / "table.md", table + "\n")
     atomic_write_json(out / "summary.json", {"preset": args.preset, "seed": args.seed,
                                              "seconds": round(elapsed, 1), "stages": log.lines,
                                              # what the decoded-image stores saved
-                                             "images": {"decoded": (DECODED.misses - reads_before[0]
-                                                                    - DECODED.from_disk + reads_before[1]),
-                                                        "from_disk": DECODED.from_disk - reads_before[1],
-                                                        "from_memory": DECODED.hits - reads_before[2]},
+                                             "images": {"decoded": misses - from_disk, "from_disk": from_disk,
+                                                        "from_memory": hits},
                                              "rows": [{k: r[k] for k in ("split", "prompt", "policy", "label", "episodes",
                                                                          "miou", "acc25", "acc50", "avg_views")}
                                                       for r in rows]})
