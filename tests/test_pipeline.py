@@ -3,6 +3,7 @@
 import json
 
 import pytest
+import torch
 
 from activegeo.cli.main import main
 from activegeo.geometry.pose_prior import VIEW_TRACKS_WEIGHT
@@ -37,6 +38,7 @@ def test_demo_writes_every_stage_metrics_and_report(demo_dir):
     # own) read them from that store, none decoded one, and each read some again from memory
     images = summary["images"]
     assert images["decoded"] == 0 and images["from_disk"] > 0 and images["from_memory"] > 0
+    assert summary["machine"]["cpu_capability"] == torch.backends.cpu.get_cpu_capability()  # what it ran on
     assert len(summary["rows"]) == 14  # 7 rows (passive, multi-view at 1 view, fixed 2, random, SFT, GRPO, oracle) x 2 splits
     assert (demo_dir / "report" / "index.html").is_file()
     assert (demo_dir / "table.md").read_text().strip() == format_table(summary["rows"])

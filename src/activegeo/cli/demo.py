@@ -29,6 +29,7 @@ def _run(args: argparse.Namespace) -> int:
     from activegeo.pipeline import format_table, run_demo
     from activegeo.report.html import write_report
     from activegeo.utils.io import atomic_write_json, atomic_write_text
+    from activegeo.utils.machine import machine_facts
 
     t0 = time.time()
     before = DECODED.misses, DECODED.from_disk, DECODED.hits
@@ -40,7 +41,8 @@ def _run(args: argparse.Namespace) -> int:
     misses, from_disk, hits = DECODED.misses - before[0], DECODED.from_disk - before[1], DECODED.hits - before[2]
     atomic_write_text(out / "table.md", table + "\n")
     atomic_write_json(out / "summary.json", {"preset": args.preset, "seed": args.seed,
-                                             "seconds": round(elapsed, 1), "stages": log.lines,
+                                             "seconds": round(elapsed, 1), "machine": machine_facts(),
+                                             "stages": log.lines,
                                              # what the decoded-image stores saved
                                              "images": {"decoded": misses - from_disk, "from_disk": from_disk,
                                                         "from_memory": hits},

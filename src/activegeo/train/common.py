@@ -45,6 +45,7 @@ from activegeo.utils.config import (
 )
 from activegeo.utils.errors import UserError
 from activegeo.utils.io import atomic_path, atomic_write_json, read_json, sha256_file
+from activegeo.utils.machine import machine_facts
 from activegeo.utils.precision import resolve_precision
 
 STATE_FILE = "train_state.pt"
@@ -232,13 +233,10 @@ def check_run_key(run_dir: Path, key: dict) -> None:
 
 def save_run(run_dir: Path, cfg, key: dict, **facts) -> None:
     """``train_config.json`` (the settings dataclass as it is) and ``run.json`` (its key plus
-    ``facts`` the run resolved, e.g. ``world_size`` or the built model's settings)."""
+    ``facts`` the run resolved, e.g. ``world_size`` or the built model's settings, and the
+    ``machine`` it ran on, :func:`~activegeo.utils.machine.machine_facts`)."""
     atomic_write_json(Path(run_dir) / CONFIG_FILE, jsonable(cfg))
-    atomic_write_json(Path(run_dir) / RUN_FILE, jsonable({**key, **facts}))
-
-
-
-
+    atomic_write_json(Path(run_dir) / RUN_FILE, jsonable({**key, **facts, "machine": machine_facts()}))
 
 
 def publish_checkpoint(run_dir: Path, step: int, done: bool = False) -> None:
@@ -253,10 +251,6 @@ def publish_checkpoint(run_dir: Path, step: int, done: bool = False) -> None:
     for old in run_dir.glob("ckpt-*"):
         if old.name != checkpoint_dir(run_dir, step).name:
             shutil.rmtree(old, ignore_errors=True)
-
-
-
-
 
 
 def check_finite(loss: torch.Tensor, step: int, run_dir: Path) -> None:

@@ -10,29 +10,18 @@ outputs cast back to fp32 (see :func:`to_fp32`).
 from __future__ import annotations
 
 import contextlib
-from functools import lru_cache
-from pathlib import Path
 
 import torch
 
 from activegeo.utils.errors import UserError
+from activegeo.utils.machine import BF16_FLAGS, cpu_info
 
 PRECISIONS = ("auto", "fp32", "bf16", "fp16")
 
 
-@lru_cache(maxsize=1)
 def cpu_has_fast_bf16() -> bool:
     """True when /proc/cpuinfo lists ``amx_bf16`` or ``avx512_bf16`` (Linux x86)."""
-    try:
-        text = Path("/proc/cpuinfo").read_text(errors="ignore")
-    except OSError:
-        return False
-    flags = set()
-    for line in text.splitlines():
-        if line.startswith("flags"):
-            flags.update(line.split(":", 1)[1].split())
-            break
-    return bool(flags & {"amx_bf16", "avx512_bf16"})
+    return bool(cpu_info()[1] & set(BF16_FLAGS))
 
 
 def resolve_precision(precision: str, device: str | torch.device = "cpu") -> str:
