@@ -5,7 +5,7 @@ import json
 import torch
 
 from activegeo.train.common import RUN_FILE, save_run
-from activegeo.utils.machine import cpu_info, machine_facts
+from activegeo.utils.machine import cpu_info, kernel_fingerprint, machine_facts
 from activegeo.utils.precision import cpu_has_fast_bf16
 
 CPUINFO = """processor\t: 0
@@ -41,3 +41,11 @@ def test_every_run_records_its_machine_beside_its_key(tmp_path):
     save_run(tmp_path, {"lr": 1.0}, {"key": "abc"}, world_size=1)
     run = json.loads((tmp_path / RUN_FILE).read_text())
     assert run["key"] == "abc" and run["world_size"] == 1 and run["machine"] == machine_facts()
+
+
+def test_the_kernel_fingerprint_is_a_fixed_digest_per_operation():
+    first = kernel_fingerprint()
+    assert sorted(first) == ["bf16_conv", "bf16_matmul", "fp32_conv", "fp32_matmul"]
+    assert all(len(v) == 12 and int(v, 16) >= 0 for v in first.values())
+    assert kernel_fingerprint() == first  # seeded inputs, the same kernels: the same bits
+    assert first["bf16_matmul"] != first["fp32_matmul"]  # bf16 rounds: another result
