@@ -54,7 +54,9 @@ def test_steps_like_sync_vector_env_of_single_envs(reward):
             actions[0] = int(np.flatnonzero(obs_v["observed"][0])[0]) + 1
         obs_v, r_v, term_v, trunc_v, info_v = vec.step(actions)
         obs_s, r_s, term_s, trunc_s, info_s = sync.step(actions)
-        np.testing.assert_allclose(r_v, r_s, atol=1e-9)
+        # rewards are IoU gains of float32 boxes: one batch of N and N batches of one may round a box's
+        # last bit differently (seen on an AVX512 CPU: 3.5e-9), as the states' tolerance allows
+        np.testing.assert_allclose(r_v, r_s, atol=1e-6)
         np.testing.assert_array_equal(term_v, term_s)
         assert not trunc_v.any() and not trunc_s.any()
         np.testing.assert_array_equal(info_v.get("invalid_action", np.zeros(N, bool)),
