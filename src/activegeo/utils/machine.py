@@ -42,9 +42,9 @@ def cpu_info(path: str = "/proc/cpuinfo") -> tuple[str, frozenset[str]]:
 def kernel_fingerprint() -> dict[str, str]:
     """The first 12 hex digits of the sha256 of seeded CPU operations' outputs, by operation:
     ``bf16_matmul``, ``bf16_conv`` (under bf16 autocast, as training runs), ``fp32_matmul``,
-    ``fp32_conv``, at the models' sizes (~20 ms).  Equal digests and thread counts: the
-    machines compute these operations to the same bits; a differing one: weights trained on
-    them will differ."""
+    ``fp32_conv``, at the models' sizes (~0.1 s in a fresh process, mostly oneDNN's first
+    compile).  Equal digests and thread counts: the machines compute these operations to the
+    same bits; a differing one: weights trained on them will differ."""
     gen = torch.Generator().manual_seed(0)
     a, b = torch.randn(256, 512, generator=gen), torch.randn(512, 192, generator=gen)
     x, w = torch.randn(8, 32, 32, 32, generator=gen), torch.randn(48, 32, 3, 3, generator=gen)
