@@ -82,7 +82,7 @@ def later_view_pairs(loc, tok, ds, cache, prior, episodes, prompt, precision) ->
     ``logits`` and ``band`` (E, 3, N), the target point's ``cell`` and whether the view ``shown``
     it (E, 3)."""
     px, grid = loc.config["uav_px"], loc.view_grid
-    parts: dict[str, list] = {"logits": [], "band": [], "cell": [], "shown": []}
+    chunks: list[dict[str, torch.Tensor]] = []
     for lo in range(0, len(episodes), 128):
         eps = episodes[lo:lo + 128]
         feats = cache.get_many([e.scene for e in eps])
@@ -94,6 +94,7 @@ def later_view_pairs(loc, tok, ds, cache, prior, episodes, prompt, precision) ->
                                                           zip(eps, feats, strict=True)]))
         bands = prior.view_log_prior(torch.tensor([e.initial_view for e in eps]), batch.location(), grid)
         orders = [FixedKPolicy(4).view_order(e, f.available.numpy()) for e, f in zip(eps, feats, strict=True)]
+        parts: dict[str, list] = {"logits": [], "band": [], "cell": [], "shown": []}
         for step in range(LATER_VIEWS):
             ids = [o[min(step, len(o) - 1)] for o in orders]
             views = torch.stack([f.views[v - 1] for v, f in zip(ids, feats, strict=True)])
@@ -102,10 +103,8 @@ def later_view_pairs(loc, tok, ds, cache, prior, episodes, prompt, precision) ->
             parts["band"].append(bands[torch.arange(len(eps)), torch.tensor(ids) - 1])
             parts["cell"].append(torch.tensor([point_cell(p, px, grid) if p is not None else 0 for p in points]))
             parts["shown"].append(torch.tensor([p is not None for p in points]))
-    n = len(parts["cell"]) // LATER_VIEWS
-    # chunks were appended step by step: regroup to (E, 3, ...)
-    return {k: torch.cat([torch.stack(v[c * LATER_VIEWS:(c + 1) * LATER_VIEWS], 1) for c in range(n)])
-            for k, v in parts.items()}
+        chunks.append({k: torch.stack(v, 1) for k, v in parts.items()})  # (E_chunk, 3, ...)
+    return {k: torch.cat([c[k] for c in chunks]) for k in chunks[0]}
 
 
 def shown_rows(pairs: dict) -> dict:
@@ -174,7 +173,7 @@ def main() -> None:
           f"({len(scenes)} scenes), kept step {step} (held-out top-1 {held:.3f}), {time.time() - t0:.0f} s")
     print(f"{args.split} ({len(probe.episodes)} episodes, {len(rows['cell'])} later views that show the target): "
           f"top-1 cell, band-restricted match {plain:.3f}, head {learned:.3f}")
-    eps = subsample(ds.episodes, args.episodes)  # the evaluation's own subset (= the probe's)
+    eps = probe.episodes  # the evaluation's own seeded subset
     specs, batch = episode_specs(ds, eps), prompt_batch(ds, eps, tok, args.prompt)
     priors = prompt_priors(ds, loc, eps, batch, True, True, VIEW_TRACKS_WEIGHT)
     sat_px = int(ds.load_satellite(eps[0].scene).shape[1])
