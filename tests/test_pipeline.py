@@ -21,7 +21,7 @@ def demo_dir(tmp_path_factory):
 
 
 def test_demo_writes_every_stage_metrics_and_report(demo_dir):
-    for run in ("encoder", "base", "multiview", "sft", "grpo-lam0.01"):
+    for run in ("encoder", "base", "multiview", "track-head", "sft", "grpo-lam0.01"):
         assert json.loads((demo_dir / "runs" / run / "latest.json").read_text())["done"]
     for name in EVALS:
         m = json.loads((demo_dir / "eval" / name / "metrics.json").read_text())
@@ -57,6 +57,13 @@ def test_the_demo_trains_stage_1_and_the_policies_and_evaluates_with_the_pose_pr
         assert c.get("view_tracks", 0.0) == (0.0 if run == "multiview" else VIEW_TRACKS_WEIGHT), run
     c = cfg("eval/test-PBL-fixed2/eval_config.json")
     assert c["pose_prior"] and c["epipolar"] and c["view_tracks"] == VIEW_TRACKS_WEIGHT
+    # the policy stages and the active rows use the multi-view localizer with its track head
+    head = cfg("runs/track-head/train_config.json")
+    assert head["localizer"] == str(demo_dir / "runs" / "multiview")
+    for run in ("oracle", "sft", "grpo-lam0.01"):
+        assert cfg(f"runs/{run}/train_config.json")["localizer"] == str(demo_dir / "runs" / "track-head"), run
+    assert c["localizer"] == str(demo_dir / "runs" / "track-head")
+    assert cfg("eval/test-PBL-multiview-fixed1/eval_config.json")["localizer"] == str(demo_dir / "runs" / "multiview")
 
 
 def test_demo_rerun_skips_every_stage(demo_dir, capsys):

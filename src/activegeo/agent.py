@@ -1,7 +1,7 @@
 """The user-facing agent: a trained localizer + policy driving the user's own drone.
 
     agent = Agent.load("runs/demo")                      # a demo folder, or
-    agent = Agent.load(localizer="runs/demo/runs/multiview", policy="runs/demo/runs/grpo")
+    agent = Agent.load(localizer="runs/demo/runs/track-head", policy="runs/demo/runs/grpo-lam0.01")
     result = agent.localize(satellite, first_view, {"point": (31, 40)}, acquire=my_drone.capture)
 
 ``acquire(view_id) -> image`` is the caller's: it flies to viewpoint ``view_id`` (1..M, SPEC §2
@@ -95,10 +95,12 @@ class Agent:
     @classmethod
     def load(cls, run_dir: str | Path | None = None, *, localizer: str | Path | None = None,
              policy: str | Path | None = None, device: str = "cpu") -> Agent:
-        """From a demo folder (``runs/multiview`` + the GRPO run, else SFT) or explicit runs."""
+        """From a demo folder (``runs/track-head``, else ``runs/multiview``, + the GRPO run, else
+        SFT) or explicit runs."""
         if run_dir is not None:
             runs = Path(run_dir) / "runs"
-            localizer = localizer or runs / "multiview"
+            localizer = localizer or next((p for p in (runs / "track-head", runs / "multiview") if p.is_dir()),
+                                          runs / "multiview")
             if policy is None:
                 policy = next((p for p in (runs / "grpo-lam0.01", runs / "grpo", runs / "sft") if p.is_dir()), None)
         if localizer is None or policy is None:
@@ -150,7 +152,8 @@ class Agent:
             if epipolar:
                 priors["view_log_prior"] = pose_prior.view_log_prior(first, where, self.loc.view_grid).to(self.device)
             if view_tracks:
-                priors["view_tracks"] = pose_prior.view_tracks(self.loc.view_grid, view_tracks)
+                priors["view_tracks"] = pose_prior.view_tracks(self.loc.view_grid, view_tracks,
+                                                               getattr(self.loc, "track_head", None))
         rec = run_episodes(self.loc, cache, [EpisodeSpec(0, _SCENE, initial_view)], batch.to(self.device),
                            self.policy, self.sat_px, max_obs=max_obs, batch_size=1, **priors)[0]
         # model satellite pixels -> the caller's satellite pixels

@@ -3,7 +3,7 @@
 A run folder of the demo (and of ``reproduce``) looks like::
 
     OUT/data/                       the dataset (SPEC §3 layout)
-    OUT/runs/<name>/                training runs: base, multiview, oracle, sft, grpo-lam0.01, ...
+    OUT/runs/<name>/                training runs: encoder, base, multiview, track-head, oracle, sft, grpo-lam0.01, ...
     OUT/eval/<name>/                metrics.json + episodes.jsonl + eval_config.json
     OUT/report/index.html           the report (``activegeo report OUT``)
 
@@ -121,7 +121,7 @@ class Workspace:
     def __init__(self, out: str | Path, preset: str, seed: int = 0, workers: int = 2,
                  log: StageLog | None = None, progress: bool = True, data: str | Path | None = None,
                  reid: bool = True, pose_prior: bool = True, epipolar: bool = True,
-                 view_tracks: float = VIEW_TRACKS_WEIGHT):
+                 view_tracks: float = VIEW_TRACKS_WEIGHT, track_head: bool = True):
         """``data``: the dataset folder when it is not ``OUT/data`` (the seeds table trains
         every seed on the first seed's data).  ``reid``: MoPT localizers use the view-robust
         encoder (ours: ``image_backbone=dual`` with this workspace's encoder run, and the
@@ -134,10 +134,14 @@ class Workspace:
         with both, as its evaluations use them.  ``view_tracks`` (with the pose prior): the
         weight at which every later view's re-id match joins the satellite prior as ground
         tracks in the policy stages and evaluations (ours, ``PosePrior.view_tracks``; 0 = off);
-        stage multiview trains without them."""
+        stage multiview trains without them.  ``track_head`` (with the view tracks and ``reid``):
+        the policy stages and the active evaluations use run ``track-head``, the multi-view
+        localizer with its track head (ours, :mod:`activegeo.train.track_head`), instead of
+        ``multiview`` itself (:attr:`agent_localizer`)."""
         self.out, self.preset, self.seed, self.workers = Path(out), preset, seed, workers
         self.reid, self.pose_prior, self.epipolar = reid, pose_prior, pose_prior and epipolar
         self.view_tracks = view_tracks if pose_prior else 0.0
+        self.track_head = bool(track_head and reid and self.view_tracks)
         self._data = Path(data) if data is not None else self.out / "data"
         self.log = log or StageLog()
         self.progress = progress
@@ -157,6 +161,12 @@ class Workspace:
 
     def eval_path(self, name: str) -> Path:
         return self.out / "eval" / name
+
+    @property
+    def agent_localizer(self) -> str:
+        """The localizer run of the oracle, the policies and the active evaluations: ``track-head``
+        (made by :meth:`agent_localizer_run`) with the track head, else ``multiview``."""
+        return "track-head" if self.track_head else "multiview"
 
     # --- keys --------------------------------------------------------------------------
     def _matches(self, what: str, folder: Path, key: dict) -> bool:
@@ -226,6 +236,21 @@ class Workspace:
                                   init=str(self.run_path(init)) if init else None, seed=self.seed,
                                   resume=True, model=model, **overrides)
         return self._train(f"localizer {name} ({stage})", cfg, train_localizer)
+
+    def track_head_run(self, name: str = "track-head", localizer: str = "multiview", **overrides) -> Path:
+        """Train (or reuse) the track head of localizer run ``localizer`` as run ``name`` (ours)."""
+        from activegeo.train.track_head import preset, train_track_head
+
+        cfg = dataclasses.replace(preset(self.preset), localizer=str(self.run_path(localizer)), data=str(self.data),
+                                  out=str(self.run_path(name)), seed=self.seed, resume=True, **overrides)
+        return self._train(f"track head {name}", cfg, train_track_head)
+
+    def agent_localizer_run(self) -> str:
+        """Stage 1 (and its track head when this workspace uses one); the name of :attr:`agent_localizer`."""
+        self.localizer("multiview", "multiview", init="base")
+        if self.track_head:
+            self.track_head_run()
+        return self.agent_localizer
 
     def baseline(self, architecture: str) -> Path:
         """Train (or reuse) the passive baseline ``architecture`` as run ``baseline-<architecture>``."""
@@ -342,20 +367,22 @@ EVAL_EPISODES = {"demo": {"test": 2000}}
 def demo_evaluations(ws: Workspace) -> list[dict]:
     """The demo's table: passive vs active on test (P+B+L) and zero-shot (P+B)."""
     rows = []
+    active = ws.agent_localizer
     for split, prompt in (("test", "P+B+L"), ("zeroshot", "P+B")):
         tag = f"{split}-{prompt.replace('+', '')}"
         rows.append(ws.evaluate(f"{tag}-passive", "base", "passive", split, prompt,
                                 label="passive (MoPT, 1 view)"))
+        # the track head reads later views only: at one view both runs answer alike
         rows.append(ws.evaluate(f"{tag}-multiview-fixed1", "multiview", "fixed-k", split, prompt, k=1,
                                 label="multi-view localizer, 1 view"))
-        rows.append(ws.evaluate(f"{tag}-fixed2", "multiview", "fixed-k", split, prompt, k=2,
+        rows.append(ws.evaluate(f"{tag}-fixed2", active, "fixed-k", split, prompt, k=2,
                                 label="fixed 2 views"))
-        rows.append(ws.evaluate(f"{tag}-random", "multiview", "fixed-k", split, prompt, k="random",
+        rows.append(ws.evaluate(f"{tag}-random", active, "fixed-k", split, prompt, k="random",
                                 label="random 1-4 views"))
-        rows.append(ws.evaluate(f"{tag}-sft", "multiview", "sft", split, prompt, label="SFT"))
-        rows.append(ws.evaluate(f"{tag}-grpo-lam{DEMO_LAMBDA}", "multiview", f"grpo-lam{DEMO_LAMBDA}", split, prompt,
+        rows.append(ws.evaluate(f"{tag}-sft", active, "sft", split, prompt, label="SFT"))
+        rows.append(ws.evaluate(f"{tag}-grpo-lam{DEMO_LAMBDA}", active, f"grpo-lam{DEMO_LAMBDA}", split, prompt,
                                 label=f"SFT+GRPO (λ={DEMO_LAMBDA})", extra={"lam": DEMO_LAMBDA}))
-        rows.append(ws.evaluate(f"{tag}-oracle", "multiview", "oracle", split, prompt,
+        rows.append(ws.evaluate(f"{tag}-oracle", active, "oracle", split, prompt,
                                 label="greedy oracle (uses GT)"))
     return rows
 
@@ -373,10 +400,10 @@ def run_demo(out: str | Path, preset: str = "demo", seed: int = 0, workers: int 
 def train_demo_stages(ws: Workspace) -> None:
     """Every training stage of the demo (the encoder comes with the base when it uses one)."""
     ws.localizer("base", "single")
-    ws.localizer("multiview", "multiview", init="base")
-    ws.oracle("oracle", "multiview")
-    ws.sft("sft", "oracle", "multiview")
-    ws.grpo(f"grpo-lam{DEMO_LAMBDA}", "sft", "multiview", lam=DEMO_LAMBDA)
+    active = ws.agent_localizer_run()
+    ws.oracle("oracle", active)
+    ws.sft("sft", "oracle", active)
+    ws.grpo(f"grpo-lam{DEMO_LAMBDA}", "sft", active, lam=DEMO_LAMBDA)
 
 
 def format_table(rows: list[dict]) -> str:

@@ -77,11 +77,11 @@ class Tables:
         ws = self.ws
         ws.build_data()
         ws.localizer("base", "single")
-        ws.localizer("multiview", "multiview", init="base")
-        ws.oracle("oracle", "multiview")
-        ws.sft("sft", "oracle", "multiview")
+        active = ws.agent_localizer_run()
+        ws.oracle("oracle", active)
+        ws.sft("sft", "oracle", active)
         name = f"grpo-lam{grpo_lam}"
-        ws.grpo(name, "sft", "multiview", lam=grpo_lam)
+        ws.grpo(name, "sft", active, lam=grpo_lam)
         return name
 
     def fixed_rows(self, localizer: str, split: str = "test", prompt: str = "P+B+L") -> list[dict]:
@@ -95,7 +95,7 @@ class Tables:
     def passive_active(self, prompt: str, split: str, grpo: str) -> tuple[dict, dict]:
         tag = f"{split}-{prompt.replace('+', '')}"
         mopt = self.ws.evaluate(f"{tag}-passive", "base", "passive", split, prompt, label="MoPT (passive)")
-        active = self.ws.evaluate(f"{tag}-{grpo}", "multiview", grpo, split, prompt, label="ActiveMoPT")
+        active = self.ws.evaluate(f"{tag}-{grpo}", self.ws.agent_localizer, grpo, split, prompt, label="ActiveMoPT")
         return mopt, active
 
     # --- the tables --------------------------------------------------------------------
@@ -195,8 +195,8 @@ class Tables:
         grpo = self.core()
         ws = self.ws
         rows = [ws.evaluate("test-PBL-passive", "base", "passive", "test", "P+B+L", label="passive"),
-                ws.evaluate("test-PBL-sft", "multiview", "sft", "test", "P+B+L", label="SFT"),
-                ws.evaluate(f"test-PBL-{grpo}", "multiview", grpo, "test", "P+B+L", label="SFT+GRPO")]
+                ws.evaluate("test-PBL-sft", ws.agent_localizer, "sft", "test", "P+B+L", label="SFT"),
+                ws.evaluate(f"test-PBL-{grpo}", ws.agent_localizer, grpo, "test", "P+B+L", label="SFT+GRPO")]
         return self._method_table(rows, PAPER["2b"], ["passive", "SFT", "SFT+GRPO"])
 
     def _method_table(self, rows, paper, keys):
@@ -212,8 +212,8 @@ class Tables:
         rows = []
         for lam in (0.0, 0.01, 0.1):
             name = f"grpo-lam{lam}"
-            ws.grpo(name, "sft", "multiview", lam=lam)
-            rows.append(ws.evaluate(f"test-PBL-{name}", "multiview", name, "test", "P+B+L",
+            ws.grpo(name, "sft", ws.agent_localizer, lam=lam)
+            rows.append(ws.evaluate(f"test-PBL-{name}", ws.agent_localizer, name, "test", "P+B+L",
                                     label=f"λ = {lam}", extra={"lam": lam}))
         return self._method_table(rows, {f"λ = {k}": v for k, v in PAPER["3b"].items()},
                                   [f"λ = {lam}" for lam in (0.0, 0.01, 0.1)])
@@ -248,7 +248,7 @@ class Tables:
         rows = []
         for gain in (0.0, 0.015, 0.03):
             name = "oracle" if gain == 0.015 else f"oracle-gain{gain}"
-            run = self.ws.oracle(name, "multiview", min_gain=gain)
+            run = self.ws.oracle(name, self.ws.agent_localizer, min_gain=gain)
             m = read_json(run / "metrics.json")
             rows.append({"min_gain": gain, **m})
             paper = PAPER["oracle-threshold"].get(gain)
@@ -258,7 +258,7 @@ class Tables:
 
     def view_distribution(self):
         grpo = self.core()
-        m = self.ws.evaluate(f"test-PBL-{grpo}", "multiview", grpo, "test", "P+B+L", label="SFT+GRPO")
+        m = self.ws.evaluate(f"test-PBL-{grpo}", self.ws.agent_localizer, grpo, "test", "P+B+L", label="SFT+GRPO")
         lines = ["| step | ours: top viewpoints (share) | paper |", "|---|---|---|"]
         for step in (2, 3):
             shares = m["view_histograms"].get(str(step))
@@ -271,11 +271,11 @@ class Tables:
     def history(self):
         self.core()
         ws = self.ws
-        ws.sft("sft-nohist", "oracle", "multiview", use_history=False)
-        ws.grpo("grpo-nohist", "sft-nohist", "multiview", lam=DEMO_LAMBDA)
-        rows = [ws.evaluate(f"test-PBL-grpo-lam{DEMO_LAMBDA}", "multiview", f"grpo-lam{DEMO_LAMBDA}", "test", "P+B+L",
+        ws.sft("sft-nohist", "oracle", ws.agent_localizer, use_history=False)
+        ws.grpo("grpo-nohist", "sft-nohist", ws.agent_localizer, lam=DEMO_LAMBDA)
+        rows = [ws.evaluate(f"test-PBL-grpo-lam{DEMO_LAMBDA}", ws.agent_localizer, f"grpo-lam{DEMO_LAMBDA}", "test", "P+B+L",
                             label="with history"),
-                ws.evaluate("test-PBL-grpo-nohist", "multiview", "grpo-nohist", "test", "P+B+L",
+                ws.evaluate("test-PBL-grpo-nohist", ws.agent_localizer, "grpo-nohist", "test", "P+B+L",
                             label="without history")]
         return self._method_table(rows, PAPER["history"], ["with history", "without history"])
 
@@ -304,8 +304,9 @@ class Tables:
         self.core()
         ws = self.ws
         lams = (0.0, DEMO_LAMBDA, 0.1)
+        active = ws.agent_localizer
         for lam in lams:
-            ws.grpo(f"grpo-lam{lam}", "sft", "multiview", lam=lam)
+            ws.grpo(f"grpo-lam{lam}", "sft", ws.agent_localizer, lam=lam)
         lines = ["| split | prompt | method | mIoU | Acc@.25 | Acc@.50 | Avg. Views | Avg. flown (°) |",
                  "|---|---|---|---|---|---|---|---|"]
         rows = []
@@ -314,14 +315,14 @@ class Tables:
             # (evaluation name, localizer, policy, k, label); names shared with the demo and 2a
             plan = [(f"{tag}-passive", "base", "passive", 1, "passive (MoPT base, 1 view)"),
                     (f"{tag}-multiview-fixed1", "multiview", "fixed-k", 1, "multi-view localizer, 1 view"),
-                    (f"{tag}-fixed2", "multiview", "fixed-k", 2, "fixed 2 views"),
-                    (f"{tag}-multiview-fixed3", "multiview", "fixed-k", 3, "fixed 3 views"),
-                    (f"{tag}-multiview-fixed4", "multiview", "fixed-k", 4, "fixed 4 views"),
-                    (f"{tag}-random", "multiview", "fixed-k", "random", "random 1-4 views"),
-                    (f"{tag}-best-order", "multiview", "best-order", 2, "best fixed order (chosen on train)"),
-                    (f"{tag}-sft", "multiview", "sft", 2, "SFT")]
-            plan += [(f"{tag}-grpo-lam{lam}", "multiview", f"grpo-lam{lam}", 2, f"SFT+GRPO (λ={lam})") for lam in lams]
-            plan.append((f"{tag}-oracle", "multiview", "oracle", 2, "greedy oracle (uses GT)"))
+                    (f"{tag}-fixed2", active, "fixed-k", 2, "fixed 2 views"),
+                    (f"{tag}-{active}-fixed3", active, "fixed-k", 3, "fixed 3 views"),
+                    (f"{tag}-{active}-fixed4", active, "fixed-k", 4, "fixed 4 views"),
+                    (f"{tag}-random", active, "fixed-k", "random", "random 1-4 views"),
+                    (f"{tag}-best-order", active, "best-order", 2, "best fixed order (chosen on train)"),
+                    (f"{tag}-sft", active, "sft", 2, "SFT")]
+            plan += [(f"{tag}-grpo-lam{lam}", active, f"grpo-lam{lam}", 2, f"SFT+GRPO (λ={lam})") for lam in lams]
+            plan.append((f"{tag}-oracle", active, "oracle", 2, "greedy oracle (uses GT)"))
             for name, loc, policy, k, label in plan:
                 r = {**ws.evaluate(name, loc, policy, split, prompt, k=k, label=label), "label": label}
                 flown = _fmt(r.get("avg_flown_deg"), 1)
@@ -337,10 +338,10 @@ class Tables:
     def delta_rho(self):
         self.core()
         ws = self.ws
-        ws.grpo("grpo-nodrho", "sft", "multiview", lam=DEMO_LAMBDA, delta_rho=False)
-        rows = [ws.evaluate(f"test-PBL-grpo-lam{DEMO_LAMBDA}", "multiview", f"grpo-lam{DEMO_LAMBDA}", "test", "P+B+L",
+        ws.grpo("grpo-nodrho", "sft", ws.agent_localizer, lam=DEMO_LAMBDA, delta_rho=False)
+        rows = [ws.evaluate(f"test-PBL-grpo-lam{DEMO_LAMBDA}", ws.agent_localizer, f"grpo-lam{DEMO_LAMBDA}", "test", "P+B+L",
                             label="with Δρ"),
-                ws.evaluate("test-PBL-grpo-nodrho", "multiview", "grpo-nodrho", "test", "P+B+L", label="without Δρ")]
+                ws.evaluate("test-PBL-grpo-nodrho", ws.agent_localizer, "grpo-nodrho", "test", "P+B+L", label="without Δρ")]
         return self._method_table(rows, PAPER["delta-rho"], ["with Δρ", "without Δρ"])
 
 

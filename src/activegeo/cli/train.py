@@ -1,4 +1,4 @@
-"""``activegeo train localizer|oracle|sft|grpo``: one flag per field of the trainer's settings
+"""``activegeo train encoder|localizer|track-head|oracle|sft|grpo``: one flag per field of the trainer's settings
 dataclass (:mod:`activegeo.cli.flags`), over the ``--preset``'s values."""
 
 from __future__ import annotations
@@ -106,6 +106,13 @@ def _print_selection(name: str, run) -> None:
           f"avg views {m['avg_views']:.3f} (policy in {Path(run) / 'best'})")
 
 
+def _report_track_head(cfg, run) -> None:
+    m = read_json(Path(run) / "metrics.json")
+    print(f"track head: {m['pairs']} later views of {m['episodes']} train episodes; held-out top-1 cell "
+          f"{m['heldout_top1_match']:.3f} (match) -> {m['heldout_top1_head']:.3f} (head, step {m['kept_step']}); "
+          f"localizer with its head in {run}")
+
+
 def register(subparsers) -> None:
     p = subparsers.add_parser("train", help="train a localizer or the action policy")
     sub = p.add_subparsers(dest="train_command", required=True)
@@ -117,6 +124,13 @@ def register(subparsers) -> None:
         "two drone views and on the satellite are positives, every other cell of the batch a negative. "
         "Use the run with: train localizer --model image_backbone=dual --model reid_encoder=RUN.")
     _add_localizer(sub)
+    _add_trainer(
+        sub, "track-head", "activegeo.train.track_head", "TrackHeadConfig", "train_track_head", _report_track_head,
+        help="train the track head of a multi-view localizer (ours; which cell of a later view holds the target)",
+        description="Frozen localizer; a few convolutions over a later view's grid of the re-id match and the "
+        "prompt's epipolar band, trained by cross-entropy against the cell holding the target's point on "
+        "training episodes, early-stopped on a held-out share. The run is the localizer with its head: "
+        "pass it as --localizer to the oracle, SFT, GRPO and eval; the view tracks read later views through it.")
     _add_trainer(
         sub, "oracle", "activegeo.train.oracle", "OracleConfig", "run_oracle", _report_oracle,
         help="greedy-oracle trajectories (SFT data) with a frozen localizer",

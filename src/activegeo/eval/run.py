@@ -156,7 +156,8 @@ def prompt_priors(ds: GeoDataset, loc, episodes: Sequence[Episode], prompt: Prom
     camera pose: with ``pose_prior``, ``sat_log_prior`` (len(episodes), Ns) over the localizer's
     satellite cells, with ``epipolar`` too, ``view_log_prior`` (len(episodes), M, N) over every
     view's cells, and with ``view_tracks`` > 0, ``view_tracks`` (a
-    :class:`~activegeo.geometry.pose_prior.ViewTracks` of that weight); None where off.
+    :class:`~activegeo.geometry.pose_prior.ViewTracks` of that weight, through the localizer's
+    track head where it has one); None where off.
     UserError for ``epipolar`` or ``view_tracks`` without ``pose_prior`` (both are the pose
     prior's geometry) or a dataset without camera poses."""
     if not (view_tracks >= 0 and math.isfinite(view_tracks)):
@@ -169,7 +170,7 @@ def prompt_priors(ds: GeoDataset, loc, episodes: Sequence[Episode], prompt: Prom
     prior = pose_prior_for(ds, loc.sat_grid)
     views, where = torch.tensor([e.initial_view for e in episodes]), prompt.location()
     bands = prior.view_log_prior(views, where, loc.view_grid) if epipolar else None
-    tracks = prior.view_tracks(loc.view_grid, view_tracks) if view_tracks else None
+    tracks = prior.view_tracks(loc.view_grid, view_tracks, getattr(loc, "track_head", None)) if view_tracks else None
     return {"sat_log_prior": prior.log_prior(views, where), "view_log_prior": bands, "view_tracks": tracks}
 
 

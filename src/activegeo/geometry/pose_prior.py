@@ -171,10 +171,16 @@ class PosePrior:
         for 54 views of 8 x 8 cells); callers only read it."""
         return _cell_tracks(self, tuple(cell_grid))
 
-    def view_tracks(self, cell_grid: tuple[int, int], weight: float) -> ViewTracks:
+    @property
+    def track_band_scale(self) -> float:
+        """How much sharper the view tracks' band is than Attn_mv's: ``(band_sigma / track_band_sigma)**2``."""
+        return (self.band_sigma / self.track_band_sigma) ** 2
+
+    def view_tracks(self, cell_grid: tuple[int, int], weight: float, head=None) -> ViewTracks:
         """The :class:`ViewTracks` of this grid's views at ``weight``, their match restricted
-        by the band at ``track_band_sigma``."""
-        return ViewTracks(self.cell_tracks(cell_grid), weight, (self.band_sigma / self.track_band_sigma) ** 2)
+        by the band at ``track_band_sigma``, or read through the localizer's track ``head``
+        (:class:`~activegeo.models.track_head.TrackHead`) where it has one."""
+        return ViewTracks(self.cell_tracks(cell_grid), weight, self.track_band_scale, head)
 
 
 @dataclass(frozen=True)
@@ -188,17 +194,27 @@ class ViewTracks:
     satellite prior of every later decode.  ``band_scale`` sharpens the band for this match
     (``(band_sigma / track_band_sigma)**2``): the matched cell's track must cross the first
     track where the ray is, while Attn_mv keeps the wider band.  ``weight`` < 1 because a wrong
-    match is a confident wrong crossing (:data:`VIEW_TRACKS_WEIGHT`, chosen on val)."""
+    match is a confident wrong crossing (:data:`VIEW_TRACKS_WEIGHT`, chosen on val).  With a
+    ``head`` (:class:`~activegeo.models.track_head.TrackHead`, ours), the head's log-probabilities
+    from the logits and the band take the band-restricted match's place."""
 
     cells: torch.Tensor
     weight: float
     band_scale: float = 1.0
+    head: torch.nn.Module | None = None
 
     def log_prior(self, view_ids: torch.Tensor, match_logits: torch.Tensor,
                   band: torch.Tensor | None = None) -> torch.Tensor:
         """(R,) 1-based view ids, (R, N) re-id logits over their cells, (R, N) their band
         log-weights or None -> (R, Ns) float32 weighted log-mixtures (floored at -1e4)."""
-        logits = match_logits.float() if band is None else match_logits.float() + self.band_scale * band.float()
+        if self.head is not None:
+            # in float32 as it trained, whatever autocast the engine runs under
+            with torch.no_grad(), torch.autocast(match_logits.device.type, enabled=False):
+                logits = self.head(match_logits, band)  # log-probabilities: their softmax is themselves
+        elif band is None:
+            logits = match_logits.float()
+        else:
+            logits = match_logits.float() + self.band_scale * band.float()
         cells = self.cells.to(logits.device)[view_ids.to(logits.device) - 1]  # (R, N, Ns)
         mix = (torch.softmax(logits, -1)[:, None, :] @ cells)[:, 0]
         return self.weight * torch.log(mix / mix.sum(1, keepdim=True)).clamp_min(-1e4)

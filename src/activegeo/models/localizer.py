@@ -45,6 +45,7 @@ from activegeo.models.blocks import (
     weights_sha256,
 )
 from activegeo.models.prompt_encoder import PromptBatch, PromptEncoder
+from activegeo.models.track_head import TrackHead
 
 # the gate's two numbers are scaled so that stage 1's small learning rate (Adam moves a number by
 # about lr a step) can open it fully within a schedule of a few thousand steps
@@ -86,6 +87,7 @@ class Localizer(nn.Module):
         self.attn_init = CrossBlock(d, heads, ffn)
         self.attn_mv = CrossBlock(d, heads, ffn)
         self.mv_gate = None  # stage 1 may add it: enable_mv_gate
+        self.track_head = None  # a later stage may add it: enable_track_head
         self.attn_sat = CrossBlock(d, heads, ffn)
         self.heat_q, self.heat_s = nn.Linear(d, d), nn.Linear(d, d)
         self.query_embed = nn.Parameter(torch.randn(num_queries, d) * 0.1)
@@ -109,6 +111,16 @@ class Localizer(nn.Module):
             self.mv_gate = nn.Parameter(torch.zeros(2))
             if hasattr(self, "config"):
                 self.config = {**self.config, "mv_gate": True}
+
+    def enable_track_head(self, band_scale: float, hidden: int = 32) -> TrackHead:
+        """Give the localizer a :class:`~activegeo.models.track_head.TrackHead` over its view
+        grid (ours; ``activegeo train track-head`` trains it on a frozen localizer); the view
+        tracks read later views through it.  Returns the head."""
+        if self.track_head is None:
+            self.track_head = TrackHead(self.view_grid, band_scale, hidden)
+            if hasattr(self, "config"):
+                self.config = {**self.config, "track_head": self.track_head.settings()}
+        return self.track_head
 
     def gate_opening(self, i: int) -> torch.Tensor:
         """How far the gate lets a later view move the query (i = 0) or the target slot (1): 0..1."""
@@ -398,9 +410,11 @@ def build_localizer(**numbers) -> Localizer:
     numbers are kept as ``loc.config`` so a checkpoint can rebuild the same model.
 
     ``mv_gate=True`` (not a default: stage 1 adds the gate, :meth:`Localizer.enable_mv_gate`)
-    rebuilds a gated model; the configs of ungated ones do not mention it."""
+    rebuilds a gated model; the configs of ungated ones do not mention it.  ``track_head``
+    (``{"band_scale", "hidden"}``, :meth:`Localizer.enable_track_head`) likewise."""
     numbers = dict(numbers)
     mv_gate = bool(numbers.pop("mv_gate", False))
+    track_head = numbers.pop("track_head", None)
     unknown = set(numbers) - set(DEFAULTS)
     if unknown:
         raise TypeError(f"unknown localizer settings: {sorted(unknown)}")
@@ -423,4 +437,6 @@ def build_localizer(**numbers) -> Localizer:
     loc.config = cfg
     if mv_gate:
         loc.enable_mv_gate()
+    if track_head is not None:
+        loc.enable_track_head(**track_head)
     return loc
