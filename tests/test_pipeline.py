@@ -180,3 +180,11 @@ def test_a_fresh_process_returns_the_result_and_the_one_line_error():
     with pytest.raises(UserError) as there:
         run_in_fresh_process(GeoDataset, "/no/such/dataset", "train")
     assert str(there.value) == str(here.value) == "/no/such/dataset: dataset folder does not exist"
+
+
+def test_the_agent_s_localizer_is_the_track_head_run_only_where_the_view_tracks_read_it(tmp_path):
+    from activegeo.pipeline import Workspace
+
+    assert Workspace(tmp_path, "tiny").agent_localizer == "track-head"
+    for off in ({"track_head": False}, {"view_tracks": 0.0}, {"pose_prior": False}, {"reid": False}):
+        assert Workspace(tmp_path, "tiny", **off).agent_localizer == "multiview", off

@@ -181,7 +181,7 @@ def fit_head(head: TrackHead, rows: dict[str, torch.Tensor], steps: int, batch_s
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        losses.append(float(loss))
+        losses.append(float(loss.detach()))
     head.load_state_dict(best[1])
     return {"kept_step": best[2], "heldout_top1_match": match_top1, "heldout_top1_head": best[0],
             "pairs_fit": cut, "pairs_heldout": len(order) - cut,
