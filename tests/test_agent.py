@@ -109,3 +109,40 @@ def test_agent_rejects_bad_prompts(agent_and_data, prompt, msg):
     with pytest.raises(UserError, match=msg):
         agent.localize(ds.load_satellite(ep.scene), ds.load_view(ep.scene, ep.initial_view), prompt,
                        lambda v: ds.load_view(ep.scene, v))
+
+
+def test_an_agent_whose_localizer_has_a_track_head_reads_later_views_through_it(tiny_dataset, tmp_path):
+    from activegeo.models.checkpoint import load_trained_localizer
+    from models.helpers import DUAL_REID, untrained_run
+
+    ds = GeoDataset(tiny_dataset, "test")
+    loc, tok, _ = load_trained_localizer(untrained_run(tiny_dataset, tmp_path / "loc", **DUAL_REID))
+    head = loc.enable_track_head(6.25, hidden=4)
+    torch.manual_seed(1)
+    torch.nn.init.normal_(head.net[-1].weight, std=2.0)  # a correction that moves the tracks
+    save_localizer(checkpoint_dir(tmp_path / "head", 1), loc, tok)
+    publish_checkpoint(tmp_path / "head", 1, done=True)
+    policy = ActionPolicy(PolicyConfig(state_dim=loc.state_dim, num_views=ds.num_views, hidden=32))
+    with torch.no_grad():  # continue: later views are what the head reads
+        policy.stop_head.bias.fill_(-3.0)
+    policy.save(checkpoint_dir(tmp_path / "pol", 1))
+    publish_checkpoint(tmp_path / "pol", 1, done=True)
+    agent = Agent.load(localizer=tmp_path / "head", policy=tmp_path / "pol")
+    assert agent.loc.track_head is not None
+    prior = pose_prior_for(ds, agent.loc.sat_grid)
+    ep = ds.episodes[0]
+    prompt = {"point": ep.point, "box": list(ep.box), "text": ep.text}
+    res = agent.localize(ds.load_satellite(ep.scene), ds.load_view(ep.scene, ep.initial_view), prompt,
+                         lambda v: ds.load_view(ep.scene, v), initial_view=ep.initial_view, pose_prior=prior)
+    pol = LearnedPolicy(agent.policy.policy)
+    _, with_head = evaluate(agent.loc, agent.tok, ds, pol, "P+B+L", episodes=[ep], precision="fp32",
+                            pose_prior=True, epipolar=True, view_tracks=0.25)
+    assert len(res.views) > 1 and with_head[0].views == res.views
+    np.testing.assert_allclose(with_head[0].boxes, res.boxes, atol=1e-4)
+    agent.loc.track_head = None  # the same localizer's plain match answers otherwise
+    _, plain = evaluate(agent.loc, agent.tok, ds, pol, "P+B+L", episodes=[ep], precision="fp32",
+                        pose_prior=True, epipolar=True, view_tracks=0.25)
+    # both fly the same second view (chosen from the first view's state); the head moves its answer
+    assert plain[0].views[:2] == with_head[0].views[:2]
+    # (an untrained decoder moves little: ~2e-4 px here; without the head the same computation gives equal bits)
+    assert np.abs(np.subtract(plain[0].boxes[1], with_head[0].boxes[1])).max() > 1e-5
