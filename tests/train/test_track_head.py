@@ -14,6 +14,7 @@ from activegeo.models.feature_cache import FeatureCache
 from activegeo.models.reid import point_cell
 from activegeo.models.track_head import TrackHead
 from activegeo.rollout.policies import FixedKPolicy
+from activegeo.train.oracle import episode_prompt_specs
 from activegeo.train.track_head import fit_head, later_view_pairs, preset, top1, train_track_head
 from activegeo.utils.errors import UserError
 from activegeo.utils.io import read_json
@@ -110,3 +111,23 @@ def test_the_track_head_benchmark_on_tiny_compares_head_and_match_paired(head_ru
     assert len(rows) == 7 and rows[0].split()[:4] == ["1", "views,", "match", "tracks"]
     assert "vs 1 view +0.0000" in rows[0]  # the reference against itself
     assert all("vs match tracks" in r for r in rows[4:])
+
+
+def test_random_prompts_draw_each_episode_s_subset_as_the_oracle_does(tiny_dataset, tmp_path):
+    loc, tok, _ = load_trained_localizer(untrained_run(tiny_dataset, tmp_path / "loc", **DUAL_REID))
+    ds = GeoDataset(tiny_dataset, "train")
+    eps, cache, prior = ds.episodes[:6], FeatureCache(loc, ds, "cpu"), pose_prior_for(ds, loc.sat_grid)
+    mixed = later_view_pairs(loc, tok, ds, cache, prior, eps, "random", "fp32", seed=3)
+    specs = episode_prompt_specs(eps, "random", 3)
+    assert len(set(specs)) > 1  # several subsets among six episodes
+    for i, (e, spec) in enumerate(zip(eps, specs, strict=True)):
+        alone = later_view_pairs(loc, tok, ds, cache, prior, [e], spec, "fp32")
+        torch.testing.assert_close(mixed["logits"][i], alone["logits"][0], atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(mixed["band"][i], alone["band"][0])
+
+
+def test_a_bad_prompt_is_refused_before_any_work(head_run, tmp_path):
+    cfg, _ = head_run
+    with pytest.raises(UserError, match="prompt"):
+        train_track_head(dataclasses.replace(cfg, prompt="P+X", out=str(tmp_path / "bad")), progress=False)
+    assert not (tmp_path / "bad").exists()

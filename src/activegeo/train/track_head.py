@@ -33,7 +33,7 @@ from activegeo.eval.run import subsample
 from activegeo.geometry.pose_prior import PosePrior, pose_prior_for
 from activegeo.models.checkpoint import checkpoint_dir, load_trained_localizer, save_localizer
 from activegeo.models.feature_cache import FeatureCache
-from activegeo.models.prompt_encoder import make_prompt_batch
+from activegeo.models.prompt_encoder import make_prompt_batch, parse_prompt_spec
 from activegeo.models.reid import point_cell
 from activegeo.models.track_head import TrackHead
 from activegeo.rollout.policies import FixedKPolicy
@@ -45,6 +45,7 @@ from activegeo.train.common import (
     save_run,
     start_or_resume,
 )
+from activegeo.train.oracle import episode_prompt_specs
 from activegeo.utils.config import input_path, output_path
 from activegeo.utils.errors import UserError
 from activegeo.utils.io import atomic_write_json
@@ -70,7 +71,8 @@ class TrackHeadConfig:
     later_views: int = 3
     """Later views per episode, in fixed-k's order (an episode with fewer repeats its last)."""
     prompt: str = "P+B+L"
-    """Prompt of the episodes (a spec such as ``P+B+L``, or ``random``)."""
+    """Prompt of the episodes: a spec such as ``P+B+L``, or ``random`` (a non-empty subset of P, B, L
+    per episode, drawn from the seed and the episode id as the oracle draws them)."""
     steps: int = 1500
     """Optimizer steps."""
     batch_size: int = 256
@@ -105,20 +107,22 @@ def preset(name: str) -> TrackHeadConfig:
 
 @torch.no_grad()
 def later_view_pairs(loc, tok, ds: GeoDataset, cache: FeatureCache, prior: PosePrior, episodes, prompt: str,
-                     precision: str, later_views: int = 3, chunk: int = 128,
+                     precision: str, later_views: int = 3, chunk: int = 128, seed: int = 0,
                      progress: bool = False) -> dict[str, torch.Tensor]:
     """Per episode and later view (fixed-k's order after the initial view; the last repeated
     where fewer): the re-id ``logits`` and the prompt's ``band`` (E, L, N) float32 over the
     view's N cells, the target point's ``cell`` (E, L) long (0 where not shown) and whether the
-    view ``shown`` it (E, L) bool; L = ``later_views``."""
+    view ``shown`` it (E, L) bool; L = ``later_views``.  ``prompt``: one spec, or ``random`` (each
+    episode's subset drawn from ``seed`` and its id, :func:`~activegeo.train.oracle.episode_prompt_specs`)."""
     px, grid = loc.config["uav_px"], loc.view_grid
+    specs = episode_prompt_specs(episodes, prompt, seed) if prompt == "random" else None
     order_of = FixedKPolicy(later_views + 1)
     chunks: list[dict[str, torch.Tensor]] = []
     for lo in tqdm(range(0, len(episodes), chunk), desc="track-head pairs", unit="chunk", disable=not progress):
         eps = episodes[lo:lo + chunk]
         feats = cache.get_many([e.scene for e in eps])
         targets = [ds.target(e.scene, e.target) for e in eps]
-        batch = make_prompt_batch(eps, px, tok, prompt)
+        batch = make_prompt_batch(eps, px, tok, prompt if specs is None else specs[lo:lo + chunk])
         with autocast(precision, "cpu"):
             tokens, pad = loc.encode_prompt(batch)
             q1 = loc.init_query(tokens, pad, torch.stack([f.views[e.initial_view - 1]
@@ -197,6 +201,8 @@ def train_track_head(cfg: TrackHeadConfig, progress: bool = True) -> Path:
     if is_finished(start_or_resume(run, cfg.resume)):
         return run
     t0 = time.time()
+    if cfg.prompt != "random":
+        parse_prompt_spec(cfg.prompt)  # a bad spec fails here, before any work
     precision = resolve_precision(cfg.precision, "cpu")
     loc, tok, _ = load_trained_localizer(cfg.localizer)
     if loc.track_head is not None:
@@ -209,7 +215,7 @@ def train_track_head(cfg: TrackHeadConfig, progress: bool = True) -> Path:
     episodes = subsample([e for e in ds.episodes if e.scene in scenes], cfg.episodes, cfg.seed)
     prior = pose_prior_for(ds, loc.sat_grid)
     pairs = later_view_pairs(loc, tok, ds, FeatureCache(loc, ds, "cpu", precision=precision), prior, episodes,
-                             cfg.prompt, precision, cfg.later_views, progress=progress)
+                             cfg.prompt, precision, cfg.later_views, seed=cfg.seed, progress=progress)
     rows = shown_rows(pairs)
     if len(rows["cell"]) < 2:
         raise UserError(f"only {len(rows['cell'])} later views of {len(episodes)} episodes show their target; "
