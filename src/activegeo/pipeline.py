@@ -33,6 +33,7 @@ from activegeo.utils.io import atomic_write_json, read_json
 from activegeo.utils.precision import resolve_precision
 
 RUN_FILE = "run.json"  # the key of a run or evaluation folder (train.common writes it for runs)
+TRACK_HEAD_RUN = "track-head"  # stage 1's localizer with its track head
 
 
 @dataclass
@@ -166,7 +167,7 @@ class Workspace:
     def agent_localizer(self) -> str:
         """The localizer run of the oracle, the policies and the active evaluations: ``track-head``
         (made by :meth:`agent_localizer_run`) with the track head, else ``multiview``."""
-        return "track-head" if self.track_head else "multiview"
+        return TRACK_HEAD_RUN if self.track_head else "multiview"
 
     # --- keys --------------------------------------------------------------------------
     def _matches(self, what: str, folder: Path, key: dict) -> bool:
@@ -237,13 +238,13 @@ class Workspace:
                                   resume=True, model=model, **overrides)
         return self._train(f"localizer {name} ({stage})", cfg, train_localizer)
 
-    def track_head_run(self, name: str = "track-head", localizer: str = "multiview", **overrides) -> Path:
-        """Train (or reuse) the track head of localizer run ``localizer`` as run ``name`` (ours)."""
+    def track_head_run(self, **overrides) -> Path:
+        """Train (or reuse) the track head of run ``multiview`` as run :data:`TRACK_HEAD_RUN` (ours)."""
         from activegeo.train.track_head import preset, train_track_head
 
-        cfg = dataclasses.replace(preset(self.preset), localizer=str(self.run_path(localizer)), data=str(self.data),
-                                  out=str(self.run_path(name)), seed=self.seed, resume=True, **overrides)
-        return self._train(f"track head {name}", cfg, train_track_head)
+        cfg = dataclasses.replace(preset(self.preset), localizer=str(self.run_path("multiview")), data=str(self.data),
+                                  out=str(self.run_path(TRACK_HEAD_RUN)), seed=self.seed, resume=True, **overrides)
+        return self._train(f"track head {TRACK_HEAD_RUN}", cfg, train_track_head)
 
     def agent_localizer_run(self) -> str:
         """Stage 1 (and its track head when this workspace uses one); the name of :attr:`agent_localizer`."""

@@ -306,7 +306,7 @@ class Tables:
         lams = (0.0, DEMO_LAMBDA, 0.1)
         active = ws.agent_localizer
         for lam in lams:
-            ws.grpo(f"grpo-lam{lam}", "sft", ws.agent_localizer, lam=lam)
+            ws.grpo(f"grpo-lam{lam}", "sft", active, lam=lam)
         lines = ["| split | prompt | method | mIoU | Acc@.25 | Acc@.50 | Avg. Views | Avg. flown (°) |",
                  "|---|---|---|---|---|---|---|---|"]
         rows = []

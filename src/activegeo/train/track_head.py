@@ -149,12 +149,15 @@ def shown_rows(pairs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     return {k: v.flatten(0, 1)[keep] for k, v in pairs.items() if k != "shown"}
 
 
+def _hit_share(log_probs: torch.Tensor, cell: torch.Tensor) -> float:
+    return float((log_probs.argmax(1) == cell).float().mean())
+
+
 @torch.no_grad()
 def top1(head: TrackHead, rows: dict[str, torch.Tensor]) -> tuple[float, float]:
     """(the band-restricted match's, the head's) share of ``rows`` whose top cell is the point's."""
-    plain = (rows["logits"].float() + head.band_scale * rows["band"].float()).argmax(1)
-    learned = head(rows["logits"], rows["band"]).argmax(1)
-    return float((plain == rows["cell"]).float().mean()), float((learned == rows["cell"]).float().mean())
+    return (_hit_share(head.match(rows["logits"], rows["band"]), rows["cell"]),
+            _hit_share(head(rows["logits"], rows["band"]), rows["cell"]))
 
 
 def fit_head(head: TrackHead, rows: dict[str, torch.Tensor], steps: int, batch_size: int, lr: float,
@@ -171,11 +174,12 @@ def fit_head(head: TrackHead, rows: dict[str, torch.Tensor], steps: int, batch_s
     fit = {k: v[order[:cut]] for k, v in rows.items()}
     held = {k: v[order[cut:]] for k, v in rows.items()}
     opt = torch.optim.AdamW(head.parameters(), lr=lr, weight_decay=weight_decay)
-    match_top1 = top1(head, held)[0]
+    match_top1 = _hit_share(head.match(held["logits"], held["band"]), held["cell"])
     best, losses = (-1.0, None, 0), []
     for step in tqdm(range(steps + 1), desc="train track head", disable=not progress):
         if step % check_every == 0 or step == steps:
-            score = top1(head, held)[1]
+            with torch.no_grad():
+                score = _hit_share(head(held["logits"], held["band"]), held["cell"])
             if score > best[0]:
                 best = (score, copy.deepcopy(head.state_dict()), step)
         if step == steps:
