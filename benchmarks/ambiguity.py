@@ -11,7 +11,10 @@ and stratum: mIoU; the paired difference to the first run (``--runs``' first, 95
 clustered by scene); the share of the stratum's episodes whose flown views include a resolving
 one.  Then the bound: if every resolvable episode of the first run scored its unambiguous
 episodes' mean, the mIoU would rise by (resolvable share) x (that gap) — what identification
-by more views could add at most.  The last line is that bound.
+by more views could add at most.  Last, per later run, its views at a cost of ``--lam`` a view:
+kept only in the strata where they earn it over the first run
+(:func:`~activegeo.eval.ambiguity.keep_where_views_pay`), the mIoU and views of that
+combination against the run's own.
 """
 
 from __future__ import annotations
@@ -23,7 +26,12 @@ from pathlib import Path
 import numpy as np
 
 from activegeo.data.dataset import GeoDataset
-from activegeo.eval.ambiguity import STRATA, dataset_episode_ambiguity, stratum
+from activegeo.eval.ambiguity import (
+    STRATA,
+    dataset_episode_ambiguity,
+    keep_where_views_pay,
+    stratum,
+)
 from activegeo.eval.metrics import paired_difference
 from activegeo.geometry.pose_prior import pose_prior_for
 from activegeo.utils.errors import UserError
@@ -36,6 +44,7 @@ def main() -> None:
     ap.add_argument("--split", default="test")
     ap.add_argument("--runs", nargs="+", required=True, help="evaluation folders (episodes.jsonl); the first is the reference")
     ap.add_argument("--margin-m", type=float, default=4.0, help="a look-alike fits a track within the target's distance + this")
+    ap.add_argument("--lam", type=float, default=0.01, help="cost of a view for the strata where views pay (GRPO's λ)")
     args = ap.parse_args()
     try:
         ds = GeoDataset(args.data, args.split)
@@ -78,6 +87,11 @@ def main() -> None:
     unamb, resolv = strata == "unambiguous", strata == "resolvable"
     bound = resolv.mean() * (iou[ref][unamb].mean() - iou[ref][resolv].mean()) if unamb.any() and resolv.any() else 0.0
     print(f"resolving every resolvable episode of {ref} to its unambiguous mean would add at most {bound:+.3f}")
+    for n in names[1:]:
+        paid = keep_where_views_pay(strata, iou[ref], views[ref], iou[n], views[n], args.lam)
+        print(f"{n} kept only in the strata where its views earn λ = {args.lam:g} a view ({', '.join(paid.kept) or 'none'}): "
+              f"mIoU {paid.miou:.3f} at {paid.views:.2f} views against {iou[n].mean():.3f} at {views[n].mean():.2f} "
+              f"({paid.miou - iou[n].mean():+.3f})")
 
 
 if __name__ == "__main__":

@@ -6,6 +6,7 @@ import re
 from types import SimpleNamespace
 
 import numpy as np
+import pytest
 import torch
 
 from activegeo.cli.main import main as cli_main
@@ -15,6 +16,7 @@ from activegeo.eval.ambiguity import (
     ambiguous_samples,
     episode_ambiguity,
     is_ambiguous,
+    keep_where_views_pay,
     track_distances,
 )
 from activegeo.geometry.pose_prior import PosePrior, pose_prior_for
@@ -98,6 +100,20 @@ def test_ambiguous_samples_agree_with_is_ambiguous(tiny_dataset):
     assert hard == expect and 0 < len(hard) < len(samples)
 
 
+def test_views_are_kept_only_in_the_strata_where_they_earn_their_cost():
+    strata = np.array(["unambiguous"] * 4 + ["resolvable"] * 2)
+    ref_iou, ref_views = np.full(6, 0.5), np.ones(6)
+    # unambiguous: +0.01 for 2 more views (0.005 a view); resolvable: +0.10 for 2 more (0.05 a view)
+    run_iou = np.array([0.51] * 4 + [0.6] * 2)
+    run_views = np.full(6, 3.0)
+    paid = keep_where_views_pay(strata, ref_iou, ref_views, run_iou, run_views, lam=0.01)
+    assert paid.kept == ("resolvable",)
+    assert paid.miou == pytest.approx((4 * 0.5 + 2 * 0.6) / 6) and paid.views == pytest.approx((4 + 2 * 3) / 6)
+    free = keep_where_views_pay(strata, ref_iou, ref_views, run_iou, run_views, lam=0.0)
+    assert free.kept == ("unambiguous", "resolvable") and free.miou == pytest.approx(run_iou.mean())
+    assert keep_where_views_pay(strata, ref_iou, ref_views, run_iou, run_views, lam=0.1).kept == ()
+
+
 def test_the_ambiguity_benchmark_splits_two_evaluations_into_strata(tiny_dataset, tmp_path):
     run = untrained_run(tiny_dataset, tmp_path / "loc")
     evals = []
@@ -110,7 +126,8 @@ def test_the_ambiguity_benchmark_splits_two_evaluations_into_strata(tiny_dataset
     lines = out.splitlines()
     assert "unambiguous" in lines[0] and "resolvable" in lines[0]
     assert any(line.startswith("fixed2") and "all" in line and "[" in line for line in lines)
-    assert lines[-1].startswith("resolving every resolvable episode of fixed1")
+    assert lines[-2].startswith("resolving every resolvable episode of fixed1")
+    assert re.match(r"fixed2 kept only in the strata where its views earn λ = 0.01 a view \(.*\): mIoU \d", lines[-1])
     bad = run_benchmark("ambiguity.py", "--data", tiny_dataset, "--runs", tmp_path, check=False)
     assert bad.returncode != 0 and "not an evaluation folder" in bad.stderr and "Traceback" not in bad.stderr
 

@@ -111,3 +111,27 @@ def ambiguous_samples(ds, samples: list[tuple[str, int, int]], prior: PosePrior,
         if point is not None and is_ambiguous(prior, frame, ds.uav_size(scene)[0], t, view, point, margin_m):
             out.append(i)
     return out
+
+
+@dataclass(frozen=True)
+class PaidStrata:
+    """:func:`keep_where_views_pay`'s answer: the combined policy's mIoU and mean views, and
+    the strata where it follows the run."""
+
+    miou: float
+    views: float
+    kept: tuple[str, ...]
+
+
+def keep_where_views_pay(strata: np.ndarray, ref_iou: np.ndarray, ref_views: np.ndarray,
+                         run_iou: np.ndarray, run_views: np.ndarray, lam: float) -> PaidStrata:
+    """A cost-aware reading of two evaluations on the same episodes (all arrays (E,), aligned):
+    follow ``run`` in each stratum where its extra views over ``ref`` earn more than ``lam`` a
+    view (mean IoU gain > ``lam`` x mean extra views, the return GRPO maximises) and answer as
+    ``ref`` elsewhere.  The best a policy that knew each episode's stratum, and nothing finer,
+    could make of ``run``'s views at that cost."""
+    kept = tuple(s for s in STRATA if (m := strata == s).any()
+                 and (run_iou[m] - ref_iou[m]).mean() > lam * (run_views[m] - ref_views[m]).mean())
+    follow = np.isin(strata, kept)
+    return PaidStrata(float(np.where(follow, run_iou, ref_iou).mean()),
+                      float(np.where(follow, run_views, ref_views).mean()), kept)
