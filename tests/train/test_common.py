@@ -7,6 +7,7 @@ import torch
 
 from activegeo.train.common import (
     check_finite,
+    input_identity,
     load_training_state,
     run_key,
     save_training_state,
@@ -60,3 +61,12 @@ def test_a_switch_added_later_stays_out_of_the_key_at_its_default():
     assert "mv_gate" not in run_key(plain)["settings"]  # runs made before the gate stay valid
     gated = run_key(dataclasses.replace(plain, mv_gate=True))
     assert gated["settings"]["mv_gate"] is True and gated["key"] != run_key(plain)["key"]
+
+
+def test_an_input_path_that_does_not_exist_or_holds_nothing_known_is_named(tmp_path):
+    with pytest.raises(UserError, match="does not exist") as missing:
+        input_identity(tmp_path / "nowhere")
+    assert str(tmp_path / "nowhere") in str(missing.value)
+    (tmp_path / "stray").mkdir()
+    with pytest.raises(UserError, match="neither a dataset, a training run nor an oracle run"):
+        input_identity(tmp_path / "stray")

@@ -192,6 +192,8 @@ def input_identity(path: str | Path) -> str:
     ``best`` policy, else its newest checkpoint), of an oracle run's trajectories, or the
     fingerprint of a dataset."""
     path = Path(path)
+    if not path.exists():
+        raise UserError("does not exist", path)
     if (path / BEST_DIR / CONFIG).is_file():
         return str(read_json(path / BEST_DIR / CONFIG)["weights_sha256"])
     if (path / LATEST_FILE).is_file():
