@@ -34,14 +34,19 @@ class TrackHead(nn.Module):
         nn.init.zeros_(self.net[-1].weight)
         nn.init.zeros_(self.net[-1].bias)
 
+    def _scaled(self, logits: torch.Tensor, band: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(R, N) float32 logits and the band at this head's scale (zeros without a band)."""
+        logits = logits.float()
+        return logits, torch.zeros_like(logits) if band is None else self.band_scale * band.float()
+
     def match(self, logits: torch.Tensor, band: torch.Tensor | None = None) -> torch.Tensor:
         """The band-restricted match the head corrects: (R, N) log-probabilities."""
-        logits = logits.float()
-        return torch.log_softmax(logits if band is None else logits + self.band_scale * band.float(), -1)
+        logits, scaled = self._scaled(logits, band)
+        return torch.log_softmax(logits + scaled, -1)
 
     def forward(self, logits: torch.Tensor, band: torch.Tensor | None = None) -> torch.Tensor:
-        logits, match = logits.float(), self.match(logits, band)
-        scaled = torch.zeros_like(logits) if band is None else self.band_scale * band.float()
+        logits, scaled = self._scaled(logits, band)
+        match = torch.log_softmax(logits + scaled, -1)
         # log-probabilities are in the tens of nats: a tenth keeps the inputs near unit size
         maps = torch.stack([torch.log_softmax(logits, -1), scaled, match], 1) / 10
         return torch.log_softmax(match + self.net(maps.view(len(maps), 3, *self.grid)).flatten(1), -1)
