@@ -27,6 +27,7 @@ def test_registered_id_builds_the_env():
     env = gym.make(ENV_ID, localizer=loc, cache=cache, episodes=eps, prompt=prompt, sat_px=SAT)
     obs, info = env.reset(seed=0)
     assert obs["observed"].sum() == 1 and info["action_mask"][0] == 1
+    assert obs["observed"][obs["initial_view"] - 1] == 1  # the prompted view is the observed one
 
 
 def test_info_leaves_episode_to_record_episode_statistics():

@@ -46,6 +46,7 @@ def test_steps_like_sync_vector_env_of_single_envs(reward):
     for _ in range(40):
         np.testing.assert_allclose(obs_v["state"], obs_s["state"], rtol=1e-5, atol=1e-6)
         np.testing.assert_array_equal(obs_v["observed"], obs_s["observed"])
+        np.testing.assert_array_equal(obs_v["initial_view"], obs_s["initial_view"])
         np.testing.assert_array_equal(info_v["action_mask"], info_s["action_mask"])
         np.testing.assert_array_equal(info_v["episode_id"], info_s["episode_id"])
         # a random legal action per env; now and then an illegal one (taken as Stop)

@@ -164,3 +164,102 @@ def test_default_size_is_small():
     pi = ActionPolicy(PolicyConfig(state_dim=261))
     n = sum(p.numel() for p in pi.parameters())
     assert 50_000 < n < 800_000
+
+
+# --- the initial view's frame (ours) -----------------------------------------------------
+RINGS, AZ = 2, 5  # a 10-viewpoint grid: ids 1..5 on ring 1, 6..10 on ring 2
+
+
+def _initial_frame_policy(**kw):
+    return _policy(view_frame="initial", azimuths=AZ, **kw)
+
+
+def test_initial_frame_slots_turn_by_the_initial_azimuth():
+    pi = _initial_frame_policy()
+    # hand-worked: initial view 4 = (ring 1, azimuth 3); slot (ring r, d) shows azimuth (3 + d) % 5
+    frame = pi.frame_ids(torch.tensor([4, 1, 10]), 3)
+    assert frame[0].tolist() == [3, 4, 0, 1, 2, 8, 9, 5, 6, 7]
+    assert frame[1].tolist() == list(range(M))  # azimuth 0: the grid as it is
+    assert frame[2].tolist() == [4, 0, 1, 2, 3, 9, 5, 6, 7, 8]  # view 10 = (ring 2, azimuth 4)
+    assert _policy().frame_ids(torch.tensor([4]), 1) is None
+
+
+def _turned(mask: torch.Tensor, steps: int) -> torch.Tensor:
+    """The same episodes seen with every viewpoint ``steps`` azimuths further clockwise."""
+    return mask.reshape(len(mask), RINGS, AZ).roll(steps, dims=2).reshape(len(mask), M)
+
+
+def test_initial_frame_is_equivariant_to_turning_the_grid():
+    pi = _initial_frame_policy()
+    state, observed, available = _inputs(B=8)
+    initial = torch.randint(1, M + 1, (8,), generator=torch.Generator().manual_seed(1))
+    stop, view = pi.logits(state, observed, available, initial)
+    ring, k = (initial - 1) // AZ, (initial - 1) % AZ
+    turned = ring * AZ + (k + 2) % AZ + 1
+    stop2, view2 = pi.logits(state, _turned(observed, 2), _turned(available, 2), turned)
+    torch.testing.assert_close(stop2, stop)
+    torch.testing.assert_close(view2, _turned(view, 2))
+    # the absolute frame has no such symmetry
+    absolute = _policy()
+    _, a = absolute.logits(state, observed, available)
+    _, b = absolute.logits(state, _turned(observed, 2), _turned(available, 2))
+    both = torch.isfinite(b) & torch.isfinite(_turned(a, 2))
+    assert not torch.allclose(b[both], _turned(a, 2)[both])
+
+
+def test_initial_frame_needs_the_initial_view_and_whole_rings():
+    pi = _initial_frame_policy()
+    state, observed, available = _inputs(B=3)
+    with pytest.raises(ValueError, match="initial view id"):
+        pi.logits(state, observed, available)
+    with pytest.raises(ValueError, match="whole rings"):
+        _policy(view_frame="initial", azimuths=3)
+    with pytest.raises(ValueError, match="view_frame"):
+        _policy(view_frame="relative")
+
+
+def test_initial_frame_roundtrip_and_old_configs_load_absolute(tmp_path):
+    pi = _initial_frame_policy()
+    pi.save(tmp_path / "run")
+    back = ActionPolicy.load(tmp_path / "run")
+    assert back.cfg == pi.cfg and back.cfg.view_frame == "initial"
+    state, observed, available = _inputs()
+    initial = torch.randint(1, M + 1, (len(state),), generator=torch.Generator().manual_seed(2))
+    torch.testing.assert_close(back.joint_log_probs(state, observed, available, initial),
+                               pi.joint_log_probs(state, observed, available, initial))
+    # a checkpoint written before the frame existed has no view_frame: it is the absolute one
+    config = tmp_path / "run" / "config.json"
+    meta = json.loads(config.read_text())
+    meta["config"] = {k: v for k, v in meta["config"].items() if k not in ("view_frame", "azimuths")}
+    config.write_text(json.dumps(meta))
+    assert ActionPolicy.load(tmp_path / "run").cfg.view_frame == "absolute"
+
+
+def test_sft_gain_target_in_the_initial_frame_learns_a_relative_slot():
+    """Every episode's best next view is one azimuth step clockwise of its initial view: in the
+    initial frame that is one slot, learnt for every initial view at once."""
+    torch.manual_seed(0)
+    B = 64
+    initial = torch.arange(B) % M + 1
+    observed = torch.zeros(B, M, dtype=torch.bool)
+    observed[torch.arange(B), initial - 1] = True
+    available = torch.ones(B, M, dtype=torch.bool)
+    state = torch.zeros(B, D)
+    ring, k = (initial - 1) // AZ, (initial - 1) % AZ
+    best = ring * AZ + (k + 1) % AZ  # 0-based
+    gain = torch.full((B, M), 0.0)
+    gain[torch.arange(B), best] = 0.05
+    gain[observed] = float("nan")
+    actions = best + 1
+    pi = _initial_frame_policy()
+    opt = torch.optim.Adam(pi.parameters(), lr=1e-2)
+    losses = []
+    for _ in range(150):
+        loss, _ = sft_loss(pi, state, observed, available, actions, view_gain=gain, initial=initial)
+        losses.append(float(loss.detach()))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert losses[-1] < 0.1 * losses[0]
+    out = pi.evaluate(state, observed, available, initial, greedy=True)
+    assert (out.view_logits.argmax(1) == best).all()

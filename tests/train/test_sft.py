@@ -108,6 +108,21 @@ def test_stop_balance_weight_and_its_run(sft_run, tiny_dataset, tiny_localizer, 
     assert json.loads((sft_run / "run.json").read_text())["continue_weight"] == 1.0  # plain BCE
 
 
+def test_the_presets_view_frames(sft_run, tiny_dataset, tiny_localizer, oracle_run, tmp_path):
+    """tiny (like demo) trains in the initial view's frame, turning by the dataset's azimuths;
+    the SPEC's absolute frame is one switch away."""
+    grid = GeoDataset(tiny_dataset, "val").grid
+    policy, _ = load_trained_policy(sft_run)
+    assert (policy.cfg.view_frame, policy.cfg.azimuths) == ("initial", grid.azimuths_per_ring)
+    assert (preset("paper").view_frame, preset("paper").view_target) == ("absolute", "oracle")
+    run = train_sft(_cfg(tiny_dataset, tiny_localizer, oracle_run, tmp_path / "abs", epochs=1,
+                         view_frame="absolute"), progress=False)
+    assert load_trained_policy(run)[0].cfg.view_frame == "absolute"
+    with pytest.raises(UserError, match="view-frame must be absolute or initial"):
+        train_sft(_cfg(tiny_dataset, tiny_localizer, oracle_run, tmp_path / "bad", view_frame="north"),
+                  progress=False)
+
+
 def test_refuses_trajectories_of_another_localizer(tiny_dataset, oracle_run, tmp_path):
     other = tmp_path / "loc"
     shutil.copytree(Path(json.loads((oracle_run / "trajectories.json").read_text())["localizer"]), other)

@@ -2,7 +2,8 @@
 
 Actions: ``Discrete(M + 1)``, 0 = Stop, i = fly to viewpoint i.  Observation: a Dict with
 ``"state"`` (D_state,) float32, the localizer's detached state embedding, and
-``"observed"`` (M,) int8, the observation history (1 = observed).  ``info["action_mask"]``
+``"observed"`` (M,) int8, the observation history (1 = observed), and ``"initial_view"``, the
+prompted viewpoint id 1..M (what a policy in the initial view's frame turns by).  ``info["action_mask"]``
 (M + 1,) int8 and :meth:`ActiveGeoEnv.action_masks` (bool) mark legal actions, the
 conventions of Gymnasium's Taxi and of MaskablePPO; Stop is always legal.  A masked action
 (an observed or unavailable viewpoint) is taken as Stop, with ``info["invalid_action"]``.
@@ -34,9 +35,11 @@ from activegeo.rollout.rewards import RewardConfig, step_rewards
 
 
 def observation_space(state_dim: int, num_views: int) -> spaces.Dict:
-    """The Dict space of one env: ``state`` (D,) float32 and ``observed`` (M,) int8."""
+    """The Dict space of one env: ``state`` (D,) float32, ``observed`` (M,) int8 and
+    ``initial_view`` (an int64 id 1..M)."""
     return spaces.Dict({"state": spaces.Box(-np.inf, np.inf, (state_dim,), np.float32),
-                        "observed": spaces.MultiBinary(num_views)})
+                        "observed": spaces.MultiBinary(num_views),
+                        "initial_view": spaces.Discrete(num_views, start=1)})
 
 
 class ActiveGeoEnv(gym.Env):
@@ -100,6 +103,7 @@ class ActiveGeoEnv(gym.Env):
         return {
             "state": self._batch.state[0].cpu().numpy().astype(np.float32),
             "observed": self._batch.observed[0].cpu().numpy().astype(np.int8),
+            "initial_view": np.int64(self._batch.episodes[0].initial_view),
         }
 
     def action_masks(self) -> np.ndarray:

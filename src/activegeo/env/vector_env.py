@@ -122,7 +122,8 @@ class ActiveGeoVectorEnv(VectorEnv):
 
     def _obs(self) -> dict[str, np.ndarray]:
         return {"state": self._batch.state.cpu().numpy().astype(np.float32),
-                "observed": self._batch.observed.cpu().numpy().astype(np.int8)}
+                "observed": self._batch.observed.cpu().numpy().astype(np.int8),
+                "initial_view": np.array([e.initial_view for e in self._batch.episodes], dtype=np.int64)}
 
     def _info(self, invalid: np.ndarray) -> dict:
         recs = self._batch.records

@@ -2,9 +2,19 @@
 
 Inputs, and nothing else: the detached localization state (``Localizer.state_embedding``,
 (B, D_state)) and the observation history, a binary observed/unseen status per viewpoint
-(B, M).  The history goes through a learned embedding that can be switched off for the
-paper's ablation; the observed mask still masks the view head either way.  Observed and
-unavailable viewpoints get -inf view logits; nothing is masked by visibility.
+(B, M), plus the initial (prompted) viewpoint id (B,).  The history goes through a learned
+embedding that can be switched off for the paper's ablation; the observed mask still masks
+the view head either way.  Observed and unavailable viewpoints get -inf view logits; nothing
+is masked by visibility.
+
+The view frame: with ``view_frame="absolute"`` (SPEC §6) the history embedding and the view
+head see viewpoint ids as they are.  With ``view_frame="initial"`` (ours) both see the grid
+turned so that the initial view's azimuth is azimuth 0: slot ``(ring, d)`` is the viewpoint
+of that ring ``d`` azimuth steps clockwise of the initial view.  A target's surroundings
+come at any azimuth, so what a next view is worth depends on where it is seen from relative
+to the first view (e.g. 90 degrees round versus straight across), not on its compass
+bearing; in the initial frame every episode teaches the same slot that, instead of one
+viewpoint id in 18.  The logits come back per viewpoint id, so actions are unchanged.
 
 Actions are ``0 = Stop`` and ``v = 1..M`` = continue to viewpoint v.  The joint
 log-probability of an action is ``log p_stop`` for Stop and
@@ -46,6 +56,15 @@ class PolicyConfig:
     """Hidden layers of the shared trunk."""
     use_history: bool = True
     """False = the paper's "w/o observation-history embedding" ablation (mask still applies)."""
+    view_frame: str = "absolute"
+    """``absolute`` = viewpoint ids as they are (SPEC §6); ``initial`` = history and view head in
+    the initial view's azimuth frame (ours; see the module docstring)."""
+    azimuths: int = 18
+    """Azimuths per ring of the viewpoint grid (ids ``azimuths*(ring-1) + k + 1``); the initial
+    frame turns the grid by whole azimuth steps."""
+
+
+VIEW_FRAMES = ("absolute", "initial")
 
 
 class PolicyOutput(NamedTuple):
@@ -66,6 +85,10 @@ class ActionPolicy(nn.Module):
 
     def __init__(self, cfg: PolicyConfig):
         super().__init__()
+        if cfg.view_frame not in VIEW_FRAMES:
+            raise ValueError(f"view_frame must be {' or '.join(VIEW_FRAMES)}, not {cfg.view_frame!r}")
+        if cfg.view_frame == "initial" and (cfg.azimuths < 1 or cfg.num_views % cfg.azimuths):
+            raise ValueError(f"{cfg.num_views} viewpoints are not whole rings of {cfg.azimuths} azimuths")
         self.cfg = cfg
         self.state_norm = nn.LayerNorm(cfg.state_dim)
         in_dim = cfg.state_dim
@@ -80,27 +103,47 @@ class ActionPolicy(nn.Module):
         self.stop_head = nn.Linear(in_dim, 1)
         self.view_head = nn.Linear(in_dim, cfg.num_views)
 
+    def frame_ids(self, initial: torch.Tensor | None, num_rows: int) -> torch.Tensor | None:
+        """(B, M) long: the 0-based viewpoint index at each slot of the policy's frame, or None
+        in the absolute frame.  ``initial`` (B,) long viewpoint ids 1..M."""
+        if self.cfg.view_frame == "absolute":
+            return None
+        if initial is None or initial.shape != (num_rows,):
+            raise ValueError("a policy in the initial view's frame needs the initial view id of every row")
+        A = self.cfg.azimuths
+        slot = torch.arange(self.cfg.num_views, device=initial.device)
+        turn = (initial.long() - 1) % A
+        return slot // A * A + (slot % A + turn[:, None]) % A
+
     def logits(
-        self, state: torch.Tensor, observed: torch.Tensor, available: torch.Tensor
+        self, state: torch.Tensor, observed: torch.Tensor, available: torch.Tensor,
+        initial: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """state (B, D_state), observed/available (B, M) bool -> stop logit (B,), masked view
-        logits (B, M) with -inf on observed or unavailable views."""
+        """state (B, D_state), observed/available (B, M) bool, initial (B,) long viewpoint ids
+        (needed in the initial frame) -> stop logit (B,), masked view logits (B, M) per
+        viewpoint id, -inf on observed or unavailable views."""
+        frame = self.frame_ids(initial, len(state))
         x = self.state_norm(state.detach())
         if self.cfg.use_history:
-            x = torch.cat([x, self.history(observed.to(x.dtype))], dim=-1)
+            seen = observed if frame is None else observed.gather(1, frame)
+            x = torch.cat([x, self.history(seen.to(x.dtype))], dim=-1)
         h = self.trunk(x)
+        view = self.view_head(h)
+        if frame is not None:  # slot j of the frame -> viewpoint frame[:, j]
+            view = torch.empty_like(view).scatter_(1, frame, view)
         selectable = available & ~observed
-        view = self.view_head(h).masked_fill(~selectable, float("-inf"))
+        view = view.masked_fill(~selectable, float("-inf"))
         return self.stop_head(h).squeeze(-1), view
 
     def joint_log_probs(
-        self, state: torch.Tensor, observed: torch.Tensor, available: torch.Tensor
+        self, state: torch.Tensor, observed: torch.Tensor, available: torch.Tensor,
+        initial: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """(B, M+1) joint log-probabilities of [Stop, view 1..M]; -inf on masked views.
 
         A row with no selectable view puts all mass on Stop.
         """
-        stop_logit, view = self.logits(state, observed, available)
+        stop_logit, view = self.logits(state, observed, available, initial)
         return _joint(stop_logit, view)
 
     def evaluate(
@@ -108,6 +151,7 @@ class ActionPolicy(nn.Module):
         state: torch.Tensor,
         observed: torch.Tensor,
         available: torch.Tensor,
+        initial: torch.Tensor | None = None,
         actions: torch.Tensor | None = None,
         greedy: bool = False,
         generator: torch.Generator | None = None,
@@ -117,7 +161,7 @@ class ActionPolicy(nn.Module):
         Picking is greedy (our rule: Stop if p_stop >= 0.5, else the best unseen view) or
         sampled from the joint distribution with ``generator``.
         """
-        stop_logit, view = self.logits(state, observed, available)
+        stop_logit, view = self.logits(state, observed, available, initial)
         logp = _joint(stop_logit, view)
         if actions is None:
             if greedy:
@@ -171,6 +215,7 @@ def sft_loss(
     continue_weight: float = 1.0,
     view_gain: torch.Tensor | None = None,
     view_tau: float = 0.01,
+    initial: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """L_SFT = BCE(stop) + CE(view) over oracle decisions (SPEC §8).
 
@@ -186,7 +231,7 @@ def sft_loss(
     distribution is then ``softmax(expected gain / view_tau)``.  The term is still named
     ``ce`` in the returned parts.
     """
-    stop_logit, view = policy.logits(state, observed, available)
+    stop_logit, view = policy.logits(state, observed, available, initial)
     stop_target = (actions == 0).to(stop_logit.dtype)
     w = torch.where(actions == 0, 1.0, continue_weight).to(stop_logit.dtype)
     bce = (F.binary_cross_entropy_with_logits(stop_logit, stop_target, reduction="none") * w).sum() / w.sum()

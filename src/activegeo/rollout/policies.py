@@ -193,8 +193,14 @@ class OraclePolicy:
         return Decision(torch.where(best_gain > self.min_gain, best + 1, torch.zeros_like(best)), view_gain=scored)
 
 
+def initial_views(ctx: StepContext) -> torch.Tensor:
+    """(R,) long: the initial (prompted) viewpoint id of every row of ``ctx``."""
+    return torch.tensor([e.initial_view for e in ctx.episodes], dtype=torch.long, device=ctx.state.device)
+
+
 class LearnedPolicy:
-    """Drives an :class:`ActionPolicy` from the state, observed and available masks only.
+    """Drives an :class:`ActionPolicy` from the state, the observed and available masks and
+    the initial view only.
 
     ``greedy=True`` (evaluation): Stop if p_stop >= 0.5, else the best unseen view.
     ``greedy=False`` (GRPO rollouts): sample the joint distribution with ``generator``.
@@ -204,7 +210,6 @@ class LearnedPolicy:
         self.policy, self.greedy, self.generator = policy, greedy, generator
 
     def decide(self, ctx: StepContext) -> Decision:
-        out = self.policy.evaluate(
-            ctx.state, ctx.observed, ctx.available, greedy=self.greedy, generator=self.generator
-        )
+        out = self.policy.evaluate(ctx.state, ctx.observed, ctx.available, initial_views(ctx),
+                                   greedy=self.greedy, generator=self.generator)
         return Decision(out.actions, out.log_prob)

@@ -40,6 +40,7 @@ from activegeo.models.feature_cache import FeatureCache
 from activegeo.policy.checkpoint import load_trained_policy
 from activegeo.policy.policy import ActionPolicy
 from activegeo.rollout.engine import Decision, EpisodeRecord, StepContext, run_episodes
+from activegeo.rollout.policies import initial_views
 from activegeo.rollout.rewards import GAIN_OVER, RewardConfig, episode_rewards, returns_to_go
 from activegeo.train.common import (
     DistContext,
@@ -159,12 +160,13 @@ class GroupSampler:
 
     def decide(self, ctx: StepContext) -> Decision:
         keys = np.array([e.episode for e in ctx.episodes])
+        initial = initial_views(ctx)
         actions = torch.zeros(len(keys), dtype=torch.long, device=ctx.state.device)
         log_prob = torch.zeros(len(keys), device=ctx.state.device)
         for key in np.unique(keys):
             rows = torch.as_tensor(np.flatnonzero(keys == key), device=ctx.state.device)
             out = self.policy.evaluate(ctx.state[rows], ctx.observed[rows], ctx.available[rows],
-                                       generator=self.generators[int(key)])
+                                       initial[rows], generator=self.generators[int(key)])
             actions[rows], log_prob[rows] = out.actions, out.log_prob
         return Decision(actions, log_prob)
 
@@ -187,9 +189,11 @@ def rollout(loc, cache, eset: EpisodeSet, rows: list[int], policy: ActionPolicy,
 def decision_batch(records: list[EpisodeRecord], group: int, rewards: RewardConfig,
                    angles: np.ndarray | None, device) -> dict[str, torch.Tensor]:
     """Flat decision tensors of a rollout: ``state`` (N, D_state), ``observed`` / ``available``
-    (N, M), ``action`` (N,), ``returns`` (N,) return-to-go, ``group`` (N,) (record index //
-    ``group``), and per trajectory ``traj_return`` / ``traj_views`` (B,)."""
-    cols: dict[str, list] = {k: [] for k in ("state", "observed", "available", "action", "returns", "group")}
+    (N, M), ``action`` and ``initial`` (N,) (the episode's initial view id), ``returns`` (N,)
+    return-to-go, ``group`` (N,) (record index // ``group``), and per trajectory
+    ``traj_return`` / ``traj_views`` (B,)."""
+    cols: dict[str, list] = {k: [] for k in ("state", "observed", "available", "action", "initial", "returns",
+                                             "group")}
     traj_return, traj_views = [], []
     for i, rec in enumerate(records):
         r = episode_rewards(rec, rewards, angles)
@@ -202,8 +206,10 @@ def decision_batch(records: list[EpisodeRecord], group: int, rewards: RewardConf
             cols["observed"].append(d.observed)
             cols["available"].append(d.available)
             cols["action"].append(d.action)
+            cols["initial"].append(rec.views[0])
     out = {k: torch.stack(cols[k]) for k in ("state", "observed", "available")}
     out["action"] = torch.tensor(cols["action"], dtype=torch.long)
+    out["initial"] = torch.tensor(cols["initial"], dtype=torch.long)
     out["returns"] = torch.cat(cols["returns"])
     out["group"] = torch.cat(cols["group"])
     out = {k: v.to(device) for k, v in out.items()}
@@ -215,14 +221,14 @@ def decision_batch(records: list[EpisodeRecord], group: int, rewards: RewardConf
 def update(policy: ActionPolicy, ref: ActionPolicy, batch: dict, cfg: GRPOConfig, opt, sched, params,
            ctx: DistContext, run: Path, step: int) -> dict[str, float]:
     """``cfg.update_passes`` clipped-surrogate + β·KL steps on one rollout batch."""
-    s, o, a, act = batch["state"], batch["observed"], batch["available"], batch["action"]
+    s, o, a, act, v0 = batch["state"], batch["observed"], batch["available"], batch["action"], batch["initial"]
     with torch.no_grad():
-        logp_old = policy.evaluate(s, o, a, actions=act).log_prob
-        logp_ref = ref.evaluate(s, o, a, actions=act).log_prob
+        logp_old = policy.evaluate(s, o, a, v0, actions=act).log_prob
+        logp_ref = ref.evaluate(s, o, a, v0, actions=act).log_prob
     adv = group_standardize(batch["returns"], batch["group"]).to(logp_old.dtype)
     passes = []
     for p in range(cfg.update_passes):
-        loss, logs = grpo_loss(policy.evaluate(s, o, a, actions=act).log_prob, logp_old, logp_ref, adv,
+        loss, logs = grpo_loss(policy.evaluate(s, o, a, v0, actions=act).log_prob, logp_old, logp_ref, adv,
                                cfg.clip, cfg.beta)
         optimizer_step(loss, params, opt, sched, cfg.grad_clip, ctx, step + p, run)
         passes.append(logs | {"loss": float(loss.detach())})

@@ -32,7 +32,7 @@ from activegeo.eval.run import evaluate
 from activegeo.models.checkpoint import checkpoint_dir, load_trained_localizer
 from activegeo.models.feature_cache import FeatureCache
 from activegeo.policy.checkpoint import BEST_DIR
-from activegeo.policy.policy import ActionPolicy, PolicyConfig, sft_loss
+from activegeo.policy.policy import VIEW_FRAMES, ActionPolicy, PolicyConfig, sft_loss
 from activegeo.rollout.policies import LearnedPolicy
 from activegeo.train.common import (
     DistContext,
@@ -91,6 +91,9 @@ class SFTConfig:
     """Hidden layers of each policy head."""
     use_history: bool = True
     """False = the "without observation-history embedding" ablation."""
+    view_frame: str = "absolute"
+    """The policy's view frame: ``absolute`` = viewpoint ids (SPEC §6); ``initial`` = ours, the
+    history and view head in the initial view's azimuth frame (``policy.PolicyConfig``)."""
     stop_balance: bool = False
     """Weight the oracle's Continue decisions in the stop BCE by (#Stop / #Continue), so both
     classes weigh the same (ours; off = SPEC §8).  When the oracle rarely continues, the
@@ -119,8 +122,12 @@ class SFTConfig:
 
 
 PRESETS: dict[str, SFTConfig] = {
-    "tiny": SFTConfig(epochs=3, batch_size=32, lr=3e-3, warmup=2, hidden=32, history_dim=8, val_max_episodes=16),
-    "demo": SFTConfig(epochs=8, batch_size=128, lr=1e-3, warmup=20, val_max_episodes=300),
+    # tiny and demo: the view head learns every view's expected gain in the initial view's frame
+    # (ours, README "The view head"); paper: SPEC §8's CE on the oracle's pick, per viewpoint id
+    "tiny": SFTConfig(epochs=3, batch_size=32, lr=3e-3, warmup=2, hidden=32, history_dim=8, val_max_episodes=16,
+                      view_frame="initial", view_target="gain"),
+    "demo": SFTConfig(epochs=8, batch_size=128, lr=1e-3, warmup=20, val_max_episodes=300,
+                      view_frame="initial", view_target="gain"),
     "paper": SFTConfig(epochs=24, batch_size=256, lr=1e-4, warmup=50),
 }
 PRESETS["large"] = PRESETS["paper"]
@@ -210,6 +217,20 @@ def _epoch_rows(n_total: int, seed: int, epoch: int, ctx: DistContext) -> torch.
 VIEW_TARGETS = ("oracle", "gain")
 
 
+def policy_config(cfg: SFTConfig, state_dim: int, num_views: int, data: GeoDataset) -> PolicyConfig:
+    """The policy of an SFT run; the initial frame turns by the dataset's viewpoint grid."""
+    frame = {}
+    if cfg.view_frame == "initial":
+        if data.grid is None or data.grid.num_views != num_views:
+            raise UserError("--view-frame initial needs the ring/azimuth viewpoint grid of the dataset's "
+                            "manifest", Path(cfg.data))
+        frame = {"view_frame": "initial", "azimuths": data.grid.azimuths_per_ring}
+    elif cfg.view_frame != "absolute":
+        raise UserError(f"--view-frame must be {' or '.join(VIEW_FRAMES)}, not {cfg.view_frame!r}")
+    return PolicyConfig(state_dim=state_dim, num_views=num_views, hidden=cfg.hidden, history_dim=cfg.history_dim,
+                        layers=cfg.layers, use_history=cfg.use_history, **frame)
+
+
 def train_sft(cfg: SFTConfig, ctx: DistContext | None = None, progress: bool = True) -> Path:
     """Train (or resume) one SFT run; returns the run folder."""
     if cfg.view_target not in VIEW_TARGETS:
@@ -228,10 +249,10 @@ def train_sft(cfg: SFTConfig, ctx: DistContext | None = None, progress: bool = T
         raise UserError("the oracle trajectories were made with another localizer", Path(cfg.oracle))
     loc, tok, _ = load_trained_localizer(cfg.localizer, device=ctx.device)
     t = {k: v.to(ctx.device) for k, v in data.tensors.items()}
+    val = GeoDataset(cfg.data, "val")
     seed_everything(cfg.seed)  # the same initial weights on every rank
-    policy = ActionPolicy(PolicyConfig(state_dim=loc.state_dim, num_views=t["observed"].shape[1],
-                                       hidden=cfg.hidden, history_dim=cfg.history_dim, layers=cfg.layers,
-                                       use_history=cfg.use_history)).to(ctx.device)
+    policy = ActionPolicy(policy_config(cfg, loc.state_dim, t["observed"].shape[1], val)).to(ctx.device)
+    initial = t["views"][t["decision_episode"], 0]
     if t["state"].shape[1] != loc.state_dim:
         raise UserError(f"oracle states have {t['state'].shape[1]} features, the localizer gives "
                         f"{loc.state_dim}", Path(cfg.oracle))
@@ -255,7 +276,6 @@ def train_sft(cfg: SFTConfig, ctx: DistContext | None = None, progress: bool = T
         run.mkdir(parents=True, exist_ok=True)
         save_run(run, cfg, key, world_size=ctx.world_size, policy=policy.cfg, continue_weight=continue_weight,
                  precision_resolved=precision)
-    val = GeoDataset(cfg.data, "val")
     val_eps = select_episodes(val, cfg.val_max_episodes, cfg.seed)
     cache = FeatureCache(loc, val, ctx.device, precision=precision)
     policy.train()
@@ -267,7 +287,7 @@ def train_sft(cfg: SFTConfig, ctx: DistContext | None = None, progress: bool = T
                 idx = rows[lo:lo + cfg.batch_size]
                 loss, terms = sft_loss(policy, t["state"][idx], t["observed"][idx], t["available"][idx],
                                        t["action"][idx], continue_weight,
-                                       None if gains is None else gains[idx], cfg.view_tau)
+                                       None if gains is None else gains[idx], cfg.view_tau, initial[idx])
                 optimizer_step(loss, params, opt, sched, cfg.grad_clip, ctx, epoch * steps_per_epoch + b, run)
                 sums += torch.tensor([float(loss.detach()), terms["bce"], terms["ce"]], dtype=torch.float64)
             sums = ctx.all_reduce_mean(sums / steps_per_epoch)
