@@ -263,3 +263,21 @@ def test_sft_gain_target_in_the_initial_frame_learns_a_relative_slot():
     assert losses[-1] < 0.1 * losses[0]
     out = pi.evaluate(state, observed, available, initial, greedy=True)
     assert (out.view_logits.argmax(1) == best).all()
+
+
+def test_gain_stop_target_stops_where_the_expected_best_gain_is_below_the_cost():
+    pi = _policy()
+    state, observed, available = _inputs(B=6)
+    actions = torch.zeros(6, dtype=torch.long)  # the oracle's labels are not used
+    gain = torch.zeros(6, M)
+    view = pi.logits(state, observed, available)[1].detach()
+    best_gain = 0.01 * view.amax(1)  # the view head's expected gain of its best view, tau = 0.01
+    cost = float(best_gain.median())
+    loss, parts = sft_loss(pi, state, observed, available, actions, view_gain=gain, view_tau=0.01,
+                           stop_cost=cost)
+    stop_logit, _ = pi.logits(state, observed, available)
+    expected = F.binary_cross_entropy_with_logits(stop_logit, (best_gain <= cost).float())
+    assert parts["bce"] == pytest.approx(float(expected), rel=1e-5)
+    assert 0 < int((best_gain <= cost).sum()) < 6  # both labels occur: the target follows the gains
+    with pytest.raises(ValueError, match="needs view_gain"):
+        sft_loss(pi, state, observed, available, actions, stop_cost=cost)

@@ -99,13 +99,16 @@ def test_resume_after_interruption_gives_the_same_weights(tiny_dataset, tiny_loc
 def test_stop_balance_weight_and_its_run(sft_run, tiny_dataset, tiny_localizer, oracle_run, tmp_path):
     assert stop_balance_weight(torch.tensor([0, 0, 0, 5, 0, 2])) == 2.0  # 4 Stop, 2 Continue
     assert stop_balance_weight(torch.tensor([0, 0])) == 1.0
-    run = train_sft(_cfg(tiny_dataset, tiny_localizer, oracle_run, tmp_path / "bal", epochs=1, stop_balance=True),
-                    progress=False)
+    run = train_sft(_cfg(tiny_dataset, tiny_localizer, oracle_run, tmp_path / "bal", epochs=1, stop_balance=True,
+                         stop_target="oracle"), progress=False)
     actions = load_file(str(oracle_run / "trajectories.safetensors"))["action"]
     saved = json.loads((run / "train_config.json").read_text())
     facts = json.loads((run / "run.json").read_text())
     assert saved["stop_balance"] and facts["continue_weight"] == stop_balance_weight(actions)
     assert json.loads((sft_run / "run.json").read_text())["continue_weight"] == 1.0  # plain BCE
+    with pytest.raises(UserError, match="stop-balance weighs the oracle's Stop labels"):
+        train_sft(_cfg(tiny_dataset, tiny_localizer, oracle_run, tmp_path / "bal-gain", stop_balance=True),
+                  progress=False)
 
 
 def test_the_presets_view_frames(sft_run, tiny_dataset, tiny_localizer, oracle_run, tmp_path):
@@ -114,7 +117,14 @@ def test_the_presets_view_frames(sft_run, tiny_dataset, tiny_localizer, oracle_r
     grid = GeoDataset(tiny_dataset, "val").grid
     policy, _ = load_trained_policy(sft_run)
     assert (policy.cfg.view_frame, policy.cfg.azimuths) == ("initial", grid.azimuths_per_ring)
-    assert (preset("paper").view_frame, preset("paper").view_target) == ("absolute", "oracle")
+    assert (preset("paper").view_frame, preset("paper").view_target, preset("paper").stop_target) == (
+        "absolute", "oracle", "oracle")
+    # the gain stop target prices a view at the oracle's own min gain unless told otherwise
+    min_gain = json.loads((oracle_run / "trajectories.json").read_text())["config"]["min_gain"]
+    assert json.loads((sft_run / "run.json").read_text())["stop_cost_resolved"] == min_gain
+    with pytest.raises(UserError, match="stop-target gain needs --view-target gain"):
+        train_sft(_cfg(tiny_dataset, tiny_localizer, oracle_run, tmp_path / "bad-stop", view_target="oracle"),
+                  progress=False)
     run = train_sft(_cfg(tiny_dataset, tiny_localizer, oracle_run, tmp_path / "abs", epochs=1,
                          view_frame="absolute"), progress=False)
     assert load_trained_policy(run)[0].cfg.view_frame == "absolute"

@@ -216,6 +216,7 @@ def sft_loss(
     view_gain: torch.Tensor | None = None,
     view_tau: float = 0.01,
     initial: torch.Tensor | None = None,
+    stop_cost: float | None = None,
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """L_SFT = BCE(stop) + CE(view) over oracle decisions (SPEC §8).
 
@@ -230,10 +231,22 @@ def sft_loss(
     noisy gains, a view whose gain varies more wins it more often, whatever its mean).  The policy's view
     distribution is then ``softmax(expected gain / view_tau)``.  The term is still named
     ``ce`` in the returned parts.
+
+    ``stop_cost`` (with ``view_gain``; ours) replaces the oracle's Stop labels: the stop head
+    learns to stop where the view head's own expected gain of its best view, ``view_tau * max
+    logit`` (detached), is at most ``stop_cost``, the price of a view.  The oracle stops on the
+    best of ~50 *realized* look-ahead gains and on the ground-truth IoU, which the state hardly
+    shows (README "The stop head"); the expected gain is a function of the state by construction.
     """
     stop_logit, view = policy.logits(state, observed, available, initial)
-    stop_target = (actions == 0).to(stop_logit.dtype)
-    w = torch.where(actions == 0, 1.0, continue_weight).to(stop_logit.dtype)
+    if stop_cost is not None:
+        if view_gain is None:
+            raise ValueError("stop_cost needs view_gain: the stop target is the view head's expected gain")
+        stop = view_tau * view.detach().amax(1) <= stop_cost  # no selectable view: -inf, Stop
+    else:
+        stop = actions == 0
+    stop_target = stop.to(stop_logit.dtype)
+    w = torch.where(stop, 1.0, continue_weight).to(stop_logit.dtype)
     bce = (F.binary_cross_entropy_with_logits(stop_logit, stop_target, reduction="none") * w).sum() / w.sum()
     if view_gain is not None:
         scored = ~torch.isnan(view_gain) & torch.isfinite(view)

@@ -104,6 +104,13 @@ class SFTConfig:
     (``policy.sft_loss``), the expected gain instead of the argmax's winner."""
     view_tau: float = 0.01
     """With ``view_target=gain``: gain per unit of view logit."""
+    stop_target: str = "oracle"
+    """What the stop head learns: ``oracle`` = BCE on the oracle's Stop (SPEC §8); ``gain`` = ours
+    (needs ``view_target=gain``): Stop where the view head's expected gain of its best view is at
+    most ``stop_cost`` (``policy.sft_loss``)."""
+    stop_cost: float | None = None
+    """With ``stop_target=gain``: the gain a view must be expected to bring; None = the oracle
+    run's ``min_gain``, its own rule (continue while the best view gains more) in expectation."""
     val_prompt: str = "P+B+L"
     val_max_episodes: int | None = None
     eval_batch: int = 256
@@ -122,12 +129,13 @@ class SFTConfig:
 
 
 PRESETS: dict[str, SFTConfig] = {
-    # tiny and demo: the view head learns every view's expected gain in the initial view's frame
-    # (ours, README "The view head"); paper: SPEC §8's CE on the oracle's pick, per viewpoint id
+    # tiny and demo (ours, README "The policy's heads"): the view head learns every view's expected
+    # gain in the initial view's frame and the stop head stops where the best one is below the
+    # oracle's min gain; paper: SPEC §8, BCE on the oracle's Stop and CE on its pick, per viewpoint id
     "tiny": SFTConfig(epochs=3, batch_size=32, lr=3e-3, warmup=2, hidden=32, history_dim=8, val_max_episodes=16,
-                      view_frame="initial", view_target="gain"),
+                      view_frame="initial", view_target="gain", stop_target="gain"),
     "demo": SFTConfig(epochs=8, batch_size=128, lr=1e-3, warmup=20, val_max_episodes=300,
-                      view_frame="initial", view_target="gain"),
+                      view_frame="initial", view_target="gain", stop_target="gain"),
     "paper": SFTConfig(epochs=24, batch_size=256, lr=1e-4, warmup=50),
 }
 PRESETS["large"] = PRESETS["paper"]
@@ -215,6 +223,7 @@ def _epoch_rows(n_total: int, seed: int, epoch: int, ctx: DistContext) -> torch.
 
 
 VIEW_TARGETS = ("oracle", "gain")
+STOP_TARGETS = ("oracle", "gain")
 
 
 def policy_config(cfg: SFTConfig, state_dim: int, num_views: int, data: GeoDataset) -> PolicyConfig:
@@ -237,6 +246,12 @@ def train_sft(cfg: SFTConfig, ctx: DistContext | None = None, progress: bool = T
         raise UserError(f"--view-target must be {' or '.join(VIEW_TARGETS)}, not {cfg.view_target!r}")
     if not cfg.view_tau > 0:
         raise UserError(f"--view-tau must be > 0, not {cfg.view_tau}")
+    if cfg.stop_target not in STOP_TARGETS:
+        raise UserError(f"--stop-target must be {' or '.join(STOP_TARGETS)}, not {cfg.stop_target!r}")
+    if cfg.stop_target == "gain" and cfg.view_target != "gain":
+        raise UserError("--stop-target gain needs --view-target gain (it stops on the view head's expected gain)")
+    if cfg.stop_target == "gain" and cfg.stop_balance:
+        raise UserError("--stop-balance weighs the oracle's Stop labels; --stop-target gain does not use them")
     ctx = ctx or init_distributed()
     run = Path(cfg.out)
     key = run_key(cfg)
@@ -261,6 +276,9 @@ def train_sft(cfg: SFTConfig, ctx: DistContext | None = None, progress: bool = T
         raise UserError("these oracle trajectories hold no view gains (made before they were recorded); "
                         "run `activegeo train oracle` again into a new folder", Path(cfg.oracle))
     gains = t.get("view_gain") if cfg.view_target == "gain" else None
+    stop_cost = None
+    if cfg.stop_target == "gain":
+        stop_cost = data.meta["config"]["min_gain"] if cfg.stop_cost is None else cfg.stop_cost
     params = list(policy.parameters())
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     rows_per_rank = data.num_decisions // ctx.world_size
@@ -275,7 +293,7 @@ def train_sft(cfg: SFTConfig, ctx: DistContext | None = None, progress: bool = T
     if ctx.is_main:
         run.mkdir(parents=True, exist_ok=True)
         save_run(run, cfg, key, world_size=ctx.world_size, policy=policy.cfg, continue_weight=continue_weight,
-                 precision_resolved=precision)
+                 precision_resolved=precision, stop_cost_resolved=stop_cost)
     val_eps = select_episodes(val, cfg.val_max_episodes, cfg.seed)
     cache = FeatureCache(loc, val, ctx.device, precision=precision)
     policy.train()
@@ -287,7 +305,8 @@ def train_sft(cfg: SFTConfig, ctx: DistContext | None = None, progress: bool = T
                 idx = rows[lo:lo + cfg.batch_size]
                 loss, terms = sft_loss(policy, t["state"][idx], t["observed"][idx], t["available"][idx],
                                        t["action"][idx], continue_weight,
-                                       None if gains is None else gains[idx], cfg.view_tau, initial[idx])
+                                       None if gains is None else gains[idx], cfg.view_tau, initial[idx],
+                                       stop_cost)
                 optimizer_step(loss, params, opt, sched, cfg.grad_clip, ctx, epoch * steps_per_epoch + b, run)
                 sums += torch.tensor([float(loss.detach()), terms["bce"], terms["ce"]], dtype=torch.float64)
             sums = ctx.all_reduce_mean(sums / steps_per_epoch)
