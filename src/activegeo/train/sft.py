@@ -234,8 +234,6 @@ def policy_config(cfg: SFTConfig, state_dim: int, num_views: int, data: GeoDatas
             raise UserError("--view-frame initial needs the ring/azimuth viewpoint grid of the dataset's "
                             "manifest", Path(cfg.data))
         frame = {"view_frame": "initial", "azimuths": data.grid.azimuths_per_ring}
-    elif cfg.view_frame != "absolute":
-        raise UserError(f"--view-frame must be {' or '.join(VIEW_FRAMES)}, not {cfg.view_frame!r}")
     return PolicyConfig(state_dim=state_dim, num_views=num_views, hidden=cfg.hidden, history_dim=cfg.history_dim,
                         layers=cfg.layers, use_history=cfg.use_history, **frame)
 
@@ -246,6 +244,8 @@ def train_sft(cfg: SFTConfig, ctx: DistContext | None = None, progress: bool = T
         raise UserError(f"--view-target must be {' or '.join(VIEW_TARGETS)}, not {cfg.view_target!r}")
     if not cfg.view_tau > 0:
         raise UserError(f"--view-tau must be > 0, not {cfg.view_tau}")
+    if cfg.view_frame not in VIEW_FRAMES:
+        raise UserError(f"--view-frame must be {' or '.join(VIEW_FRAMES)}, not {cfg.view_frame!r}")
     if cfg.stop_target not in STOP_TARGETS:
         raise UserError(f"--stop-target must be {' or '.join(STOP_TARGETS)}, not {cfg.stop_target!r}")
     if cfg.stop_target == "gain" and cfg.view_target != "gain":
