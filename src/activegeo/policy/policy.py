@@ -13,8 +13,9 @@ turned so that the initial view's azimuth is azimuth 0: slot ``(ring, d)`` is th
 of that ring ``d`` azimuth steps clockwise of the initial view.  A target's surroundings
 come at any azimuth, so what a next view is worth depends on where it is seen from relative
 to the first view (e.g. 90 degrees round versus straight across), not on its compass
-bearing; in the initial frame every episode teaches the same slot that, instead of one
-viewpoint id in 18.  The logits come back per viewpoint id, so actions are unchanged.
+bearing; in the initial frame what every episode teaches about "90 degrees round" lands in
+one slot instead of in one of 18 viewpoint ids.  The logits come back per viewpoint id, so
+actions are unchanged.
 
 Actions are ``0 = Stop`` and ``v = 1..M`` = continue to viewpoint v.  The joint
 log-probability of an action is ``log p_stop`` for Stop and
@@ -236,7 +237,7 @@ def sft_loss(
     learns to stop where the view head's own expected gain of its best view, ``view_tau * max
     logit`` (detached), is at most ``stop_cost``, the price of a view.  The oracle stops on the
     best of ~50 *realized* look-ahead gains and on the ground-truth IoU, which the state hardly
-    shows (README "The stop head"); the expected gain is a function of the state by construction.
+    shows (README "The policy's heads"); the expected gain is a function of the state by construction.
     """
     stop_logit, view = policy.logits(state, observed, available, initial)
     if stop_cost is not None:
