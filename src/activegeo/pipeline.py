@@ -321,7 +321,9 @@ class Workspace:
             "policy": policy if policy in BUILTIN else input_identity(self.run_path(policy)),
             "k": str(k) if policy == "fixed-k" else None,
             "precision": resolve_precision("auto", "cpu"),  # evaluations load on the CPU
-            "pose_prior": prior, "epipolar": band, "view_tracks": tracks}))
+            "pose_prior": prior, "epipolar": band, "view_tracks": tracks,
+            # best-order's train episodes once ran without the priors: those results are stale
+            **({"order_chosen_with_priors": True} if policy == "best-order" else {})}))
         if self._matches(f"eval {name}", out, key) and (out / "metrics.json").is_file():
             self.log.run(f"eval {name}", True, lambda: None)
             return {**read_json(out / "metrics.json"), "name": name}
@@ -340,7 +342,8 @@ class Workspace:
             if cache_key not in self._caches:
                 self._caches[cache_key] = FeatureCache(loc, ds, device, precision=precision)
             pol = policy if policy in BUILTIN else str(self.run_path(policy))
-            engine_policy, desc = make_policy(pol, loc, tok, self.data, k, self.seed, prompt)
+            engine_policy, desc = make_policy(pol, loc, tok, self.data, k, self.seed, prompt, pose_prior=prior,
+                                              epipolar=band, view_tracks=tracks, precision=precision)
             t0 = time.time()
             metrics, records = evaluate(loc, tok, ds, engine_policy, prompt, cache=self._caches[cache_key],
                                         max_episodes=limit, precision=precision, pose_prior=prior,

@@ -116,3 +116,26 @@ def test_eval_cli_writes_metrics_and_episodes(tiny_dataset, tiny_model, tmp_path
                "--prompt", "L", "--out", str(tmp_path / "bad")])
     assert rc == 2
     assert not (tmp_path / "bad" / "metrics.json").exists()
+
+
+def test_best_order_is_chosen_on_train_episodes_run_like_the_evaluation(tiny_dataset, tiny_model):
+    """The order's train curve starts at what the evaluation itself scores on those train
+    episodes at one view, with the same pose prior (it once ran them without it)."""
+    from activegeo.eval.policies import BEST_ORDER_TRAIN_EPISODES
+    from activegeo.rollout.policies import PassivePolicy
+
+    loc, tok = tiny_model
+    train = GeoDataset(tiny_dataset, "train")
+    eps = subsample(train.episodes, BEST_ORDER_TRAIN_EPISODES)
+    first, passive = {}, {}
+    for prior in (False, True):
+        _, desc = make_policy("best-order", loc, tok, tiny_dataset, prompt="P+B", pose_prior=prior,
+                              precision="fp32")
+        first[prior] = desc["train_miou_by_views"][0]
+        passive[prior] = evaluate(loc, tok, train, PassivePolicy(), "P+B", episodes=eps, pose_prior=prior,
+                                  precision="fp32")[0]["miou"]
+    # equal up to fp32 batch effects (other batch compositions), far apart across the prior
+    tol = 1e-5
+    assert first[True] == pytest.approx(passive[True], abs=tol)
+    assert first[False] == pytest.approx(passive[False], abs=tol)
+    assert abs(passive[True] - passive[False]) > 10 * tol

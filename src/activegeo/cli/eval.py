@@ -38,7 +38,9 @@ def _run(args: argparse.Namespace) -> int:
     t0 = time.time()
     loc, tok, _ = load_trained_localizer(cfg.localizer)
     ds = GeoDataset(cfg.data, cfg.split)
-    policy, desc = make_policy(cfg.policy, loc, tok, cfg.data, cfg.k, cfg.seed, cfg.prompt)
+    policy, desc = make_policy(cfg.policy, loc, tok, cfg.data, cfg.k, cfg.seed, cfg.prompt,
+                               pose_prior=cfg.pose_prior, epipolar=cfg.epipolar, view_tracks=cfg.view_tracks,
+                               precision=cfg.precision)
     device = next(loc.parameters()).device
     precision = resolve_precision(cfg.precision, device)
     cache = FeatureCache(loc, ds, device, disk_dir=cfg.cache_dir, max_in_memory=cfg.max_cached_scenes,

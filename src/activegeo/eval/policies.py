@@ -21,6 +21,7 @@ from activegeo.rollout.policies import (
     choose_best_order,
 )
 from activegeo.utils.errors import UserError
+from activegeo.utils.precision import resolve_precision
 
 BUILTIN = ("passive", "fixed-k", "random", "best-order", "oracle")
 BEST_ORDER_TRAIN_EPISODES = 1000
@@ -40,8 +41,12 @@ def parse_k(k: str | int) -> int | str:
 
 def make_policy(name: str, loc=None, tokenizer=None, data_root: str | Path | None = None,
                 k: str | int = 2, seed: int = 0, prompt: str = "P+B+L",
-                oracle_stop_iou: float = 0.70, oracle_min_gain: float = 0.015):
-    """-> (engine policy, description dict for metrics.json)."""
+                oracle_stop_iou: float = 0.70, oracle_min_gain: float = 0.015,
+                pose_prior: bool = False, epipolar: bool = False, view_tracks: float = 0.0,
+                precision: str = "auto"):
+    """-> (engine policy, description dict for metrics.json).  ``pose_prior``, ``epipolar``,
+    ``view_tracks`` and ``precision`` are the evaluation's (:func:`activegeo.eval.run.evaluate`):
+    ``best-order`` chooses its order on train episodes run the same way."""
     if name == "passive":
         return PassivePolicy(), {"policy": "passive"}
     if name == "fixed-k":
@@ -53,7 +58,7 @@ def make_policy(name: str, loc=None, tokenizer=None, data_root: str | Path | Non
         return (OraclePolicy(oracle_stop_iou, oracle_min_gain),
                 {"policy": "oracle", "stop_iou": oracle_stop_iou, "min_gain": oracle_min_gain})
     if name == "best-order":
-        return _best_order(loc, tokenizer, data_root, prompt)
+        return _best_order(loc, tokenizer, data_root, prompt, pose_prior, epipolar, view_tracks, precision)
     run = Path(name)
     if not run.is_dir():
         raise UserError(f"--policy must be one of {', '.join(BUILTIN)} or a policy run folder", name)
@@ -61,15 +66,19 @@ def make_policy(name: str, loc=None, tokenizer=None, data_root: str | Path | Non
     return LearnedPolicy(policy, greedy=True), {"policy": str(run), "learned": True}
 
 
-def _best_order(loc, tokenizer, data_root, prompt):
-    """Choose the order on (a seeded subset of) the train split, never on the reported split."""
-    from activegeo.eval.run import episode_specs, prompt_batch, subsample
+def _best_order(loc, tokenizer, data_root, prompt, pose_prior, epipolar, view_tracks, precision):
+    """Choose the order on (a seeded subset of) the train split, never on the reported split,
+    with the evaluation's priors and precision."""
+    from activegeo.eval.run import episode_specs, prompt_batch, prompt_priors, subsample
 
     train = GeoDataset(data_root, "train")
     eps = subsample(train.episodes, BEST_ORDER_TRAIN_EPISODES)
-    cache = FeatureCache(loc, train, next(loc.parameters()).device)
+    device = next(loc.parameters()).device
+    precision = resolve_precision(precision, device)
+    cache = FeatureCache(loc, train, device, precision=precision)
     sat_px = int(train.load_satellite(eps[0].scene).shape[1])
-    best = choose_best_order(loc, cache, episode_specs(train, eps),
-                             prompt_batch(train, eps, tokenizer, prompt), sat_px)
+    batch = prompt_batch(train, eps, tokenizer, prompt)
+    priors = prompt_priors(train, loc, eps, batch, pose_prior, epipolar, view_tracks)
+    best = choose_best_order(loc, cache, episode_specs(train, eps), batch, sat_px, precision=precision, **priors)
     return best.policy(), {"policy": "best-order", "order": best.order, "num_views": best.num_views,
                            "train_miou_by_views": best.miou_by_views}

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from activegeo.geometry.pose_prior import ViewTracks
 from activegeo.policy.policy import ActionPolicy
 from activegeo.rollout.engine import (
     MAX_OBSERVATIONS,
@@ -23,6 +24,7 @@ from activegeo.rollout.engine import (
     EpisodeBatch,
     EpisodeSpec,
     StepContext,
+    prior_rows,
 )
 from activegeo.utils.seeding import derive_seed
 
@@ -125,20 +127,28 @@ def choose_best_order(
     max_obs: int = MAX_OBSERVATIONS,
     batch_size: int = 256,
     tol: float = 0.0,
+    precision: str = "fp32",
+    sat_log_prior: torch.Tensor | None = None,
+    view_log_prior: torch.Tensor | None = None,
+    view_tracks: ViewTracks | None = None,
 ) -> BestOrder:
     """Pick the best fixed view order on (train) ``episodes`` greedily, then its length.
 
     Entry j of the order is the viewpoint that, added next to every episode's history (an
     episode where it is observed or unavailable keeps its box), maximizes the mean IoU;
     ``num_views`` is the shortest prefix whose mIoU is within ``tol`` of the best.  Exactly
-    the semantics of :class:`BestOrderPolicy`.
+    the semantics of :class:`BestOrderPolicy`.  The episodes run as the evaluation will run
+    them: ``precision`` and the per-episode priors (``sat_log_prior`` (E, Ns), ``view_log_prior``
+    (E, M, N)) and ``view_tracks`` of :func:`activegeo.eval.run.prompt_priors`.
     """
     batches = []
     for lo in range(0, len(episodes), batch_size):
         idx = list(range(lo, min(lo + batch_size, len(episodes))))
         with torch.no_grad():
             tokens, pad = localizer.encode_prompt(prompt.take(torch.as_tensor(idx)))
-        batches.append(EpisodeBatch(localizer, cache, [episodes[i] for i in idx], tokens, pad, sat_px, max_obs))
+        batches.append(EpisodeBatch(localizer, cache, [episodes[i] for i in idx], tokens, pad, sat_px, max_obs,
+                                    precision=precision, view_tracks=view_tracks,
+                                    **prior_rows(idx, sat_log_prior, view_log_prior)))
     M = batches[0].num_views
     current = [torch.tensor([r.ious[-1] for r in b.records], dtype=torch.float64) for b in batches]
     miou = [float(torch.cat(current).mean())]
