@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from activegeo.data.dataset import GeoDataset
-from activegeo.eval.run import episode_specs, prompt_batch, prompt_priors, subsample
+from activegeo.eval.run import engine_inputs, subsample
 from activegeo.geometry.pose_prior import ViewTracks
 from activegeo.models.checkpoint import load_trained_localizer
 from activegeo.models.feature_cache import FeatureCache
@@ -61,7 +61,5 @@ def load_world(data: str | Path, localizer: str | Path, split: str = "train", pr
     if not episodes:
         raise UserError(f"split '{split}' has no episodes", Path(data) / split / "episodes.jsonl")
     angles = ds.grid.angle_between_deg() if ds.grid is not None else None
-    batch = prompt_batch(ds, episodes, tok, prompt)
-    priors = prompt_priors(ds, loc, episodes, batch, pose_prior, epipolar, view_tracks)
-    return World(loc, FeatureCache(loc, ds, device), episode_specs(ds, episodes), batch,
-                 int(ds.load_satellite(episodes[0].scene).shape[1]), angles, **priors)
+    specs, batch, sat_px, priors = engine_inputs(ds, loc, tok, episodes, prompt, pose_prior, epipolar, view_tracks)
+    return World(loc, FeatureCache(loc, ds, device), specs, batch, sat_px, angles, **priors)

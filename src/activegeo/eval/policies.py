@@ -69,16 +69,14 @@ def make_policy(name: str, loc=None, tokenizer=None, data_root: str | Path | Non
 def _best_order(loc, tokenizer, data_root, prompt, pose_prior, epipolar, view_tracks, precision):
     """Choose the order on (a seeded subset of) the train split, never on the reported split,
     with the evaluation's priors and precision."""
-    from activegeo.eval.run import episode_specs, prompt_batch, prompt_priors, subsample
+    from activegeo.eval.run import engine_inputs, subsample
 
     train = GeoDataset(data_root, "train")
     eps = subsample(train.episodes, BEST_ORDER_TRAIN_EPISODES)
     device = next(loc.parameters()).device
     precision = resolve_precision(precision, device)
     cache = FeatureCache(loc, train, device, precision=precision)
-    sat_px = int(train.load_satellite(eps[0].scene).shape[1])
-    batch = prompt_batch(train, eps, tokenizer, prompt)
-    priors = prompt_priors(train, loc, eps, batch, pose_prior, epipolar, view_tracks)
-    best = choose_best_order(loc, cache, episode_specs(train, eps), batch, sat_px, precision=precision, **priors)
+    specs, batch, sat_px, priors = engine_inputs(train, loc, tokenizer, eps, prompt, pose_prior, epipolar, view_tracks)
+    best = choose_best_order(loc, cache, specs, batch, sat_px, precision=precision, **priors)
     return best.policy(), {"policy": "best-order", "order": best.order, "num_views": best.num_views,
                            "train_miou_by_views": best.miou_by_views}

@@ -127,10 +127,7 @@ def evaluate(loc, tokenizer, ds: GeoDataset, policy, prompt: str = "P+B+L",
     eps = subsample(ds.episodes if episodes is None else episodes, max_episodes)
     if cache is None:  # not ``cache or``: an empty shared cache has len 0 and would be replaced
         cache = FeatureCache(loc, ds, device, precision=precision)
-    specs = episode_specs(ds, eps)
-    batch = prompt_batch(ds, eps, tokenizer, prompt)
-    sat_px = int(ds.load_satellite(eps[0].scene).shape[1])
-    priors = prompt_priors(ds, loc, eps, batch, pose_prior, epipolar, view_tracks)
+    specs, batch, sat_px, priors = engine_inputs(ds, loc, tokenizer, eps, prompt, pose_prior, epipolar, view_tracks)
     with torch.no_grad():
         records = run_episodes(loc, cache, specs, batch, policy, sat_px, batch_size=batch_size,
                                precision=precision, **priors)
@@ -148,6 +145,17 @@ def evaluate(loc, tokenizer, ds: GeoDataset, policy, prompt: str = "P+B+L",
     if ds.grid is not None:
         metrics["avg_flown_deg"] = float(degrees_flown([r.views for r in records], ds.grid.angle_between_deg()).mean())
     return metrics, records
+
+
+def engine_inputs(ds: GeoDataset, loc, tokenizer, episodes: Sequence[Episode], prompt: str,
+                  pose_prior: bool, epipolar: bool = False, view_tracks: float = 0.0
+                  ) -> tuple[list[EpisodeSpec], PromptBatch, int, dict]:
+    """What the engine needs to run ``episodes`` as the evaluation runs them: their specs, their
+    prompt batch, the satellite's size in pixels and the :func:`prompt_priors`."""
+    batch = prompt_batch(ds, episodes, tokenizer, prompt)
+    sat_px = int(ds.load_satellite(episodes[0].scene).shape[1])
+    priors = prompt_priors(ds, loc, episodes, batch, pose_prior, epipolar, view_tracks)
+    return episode_specs(ds, episodes), batch, sat_px, priors
 
 
 def prompt_priors(ds: GeoDataset, loc, episodes: Sequence[Episode], prompt: PromptBatch,
