@@ -105,6 +105,25 @@ def test_gain_over_last_returns_final_minus_first_iou_and_a_bad_choice_is_refuse
     assert not (tmp_path / "g").exists()
 
 
+def test_batch_advantage_scale_trains_another_policy_under_its_own_key(tiny_dataset, tiny_localizer, sft_run,
+                                                                      tmp_path):
+    base = dataclasses.replace(preset("tiny"), sft=str(sft_run), localizer=str(tiny_localizer), data=str(tiny_dataset))
+    runs = {}
+    for scale in ("group", "batch"):
+        cfg = dataclasses.replace(base, out=str(tmp_path / scale), advantage_scale=scale)
+        train_grpo(cfg, progress=False)
+        assert all(math.isfinite(r["losses/loss"]) for r in _log(cfg.out))
+        runs[scale] = (json.loads((Path(cfg.out) / "run.json").read_text()), load_trained_policy(cfg.out)[0])
+    assert "advantage_scale" not in runs["group"][0]["settings"]  # SPEC's default keeps earlier runs' keys
+    assert runs["batch"][0]["settings"]["advantage_scale"] == "batch"
+    assert runs["batch"][0]["key"] != runs["group"][0]["key"]
+    assert any(not torch.equal(a, b) for a, b in zip(runs["group"][1].state_dict().values(),
+                                                       runs["batch"][1].state_dict().values(), strict=True))
+    with pytest.raises(UserError, match="--advantage-scale"):
+        train_grpo(dataclasses.replace(base, out=str(tmp_path / "bad"), advantage_scale="prompt"), progress=False)
+    assert not (tmp_path / "bad").exists()
+
+
 def test_selection_keeps_views_at_most_the_sft_policys():
     history = [{"step": 10, "miou": 0.40, "avg_views": 2.2}, {"step": 20, "miou": 0.38, "avg_views": 1.6},
                {"step": 30, "miou": 0.37, "avg_views": 1.4}]

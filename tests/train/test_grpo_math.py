@@ -1,7 +1,10 @@
+import pytest
 import torch
 
 from activegeo.policy import ActionPolicy, PolicyConfig
 from activegeo.train.grpo_math import (
+    advantages,
+    batch_scaled,
     clipped_surrogate,
     exact_kl,
     group_standardize,
@@ -31,6 +34,37 @@ def test_zero_variance_group_gives_zero_advantage_without_nan():
     assert zero_variance_share(R, g) == 0.5
     single = group_standardize(torch.tensor([2.0]), torch.tensor([0]))
     assert single.item() == 0.0
+
+
+def test_batch_scaling_keeps_the_group_mean_and_one_scale_for_the_batch():
+    R = torch.tensor([1.0, 3.0, 2.0, 2.0, 5.0, 0.0])
+    g = torch.tensor([0, 0, 0, 0, 7, 7])
+    A = batch_scaled(R, g)
+    # centred: -1, 1, 0, 0 | 2.5, -2.5; root mean square over the six: sqrt(14.5 / 6)
+    s = (14.5 / 6) ** 0.5
+    expected = torch.tensor([-1.0, 1.0, 0.0, 0.0, 2.5, -2.5]) / (s + 1e-4)
+    torch.testing.assert_close(A, expected)
+    assert batch_scaled(torch.tensor([0.3, 0.3]), torch.tensor([0, 0])).abs().max() == 0
+
+
+def test_group_std_cannot_see_the_price_of_a_view_and_batch_scaling_can():
+    # group 0: the views change nothing, returns differ only by lam per extra view (1, 2, 3 views);
+    # group 1: a view that pays 0.2 for the trajectories that fly it
+    views = torch.tensor([1.0, 2.0, 3.0, 1.0, 2.0, 2.0])
+    gain = torch.tensor([0.0, 0.0, 0.0, 0.0, 0.2, 0.2])
+    g = torch.tensor([0, 0, 0, 1, 1, 1])
+    def at(lam, scale):
+        return advantages(gain - lam * (views - 1), g, scale)
+
+    # group std: the cost-only group's advantages are the same at either price
+    torch.testing.assert_close(at(0.01, "group")[:3], at(0.1, "group")[:3], rtol=0.02, atol=0)
+    # batch scale: its weight against the paying group grows with the price (0.079 -> 1.5)
+    def weight(a):
+        return a[:3].abs().max() / a[3:].abs().max()
+
+    assert weight(at(0.1, "batch")) / weight(at(0.01, "batch")) > 10
+    with pytest.raises(ValueError, match="advantage scale"):
+        advantages(gain, g, "prompt")
 
 
 def test_k3_is_nonnegative_and_zero_at_equal_policies():

@@ -7,7 +7,9 @@ Localizer frozen; only the policy trains.  One iteration:
    (seed, iteration, episode id), so rollouts do not depend on batch layout or world size;
 2. per decision the gain-cost step reward (:mod:`activegeo.rollout.rewards`: flat λ, the
    movement cost λ_move × degrees flown, the Δρ fallback switchable), returns-to-go, and
-   advantages standardized over all decisions of the group (``group_standardize``);
+   advantages: centred on the group's mean over all its decisions and divided by the group's
+   std (SPEC §9, ``--advantage-scale group``) or by one scale for the whole rollout batch
+   (ours, ``batch``: :func:`~activegeo.train.grpo_math.batch_scaled` says why);
 3. ``update_passes`` gradient steps on the whole rollout batch with the clipped surrogate +
    β·k3 KL to the frozen SFT policy; every log-probability (old, reference and current) is
    re-scored by the same :meth:`ActionPolicy.evaluate` that sampled the actions.
@@ -57,7 +59,7 @@ from activegeo.train.common import (
     training_loop,
     warmup_cosine,
 )
-from activegeo.train.grpo_math import group_standardize, grpo_loss, zero_variance_share
+from activegeo.train.grpo_math import ADVANTAGE_SCALES, advantages, grpo_loss, zero_variance_share
 from activegeo.train.oracle import EpisodeSet, episode_set, select_episodes
 from activegeo.train.sft import (
     best_entry,
@@ -88,6 +90,9 @@ class GRPOConfig:
     """Extra cost per degree flown between consecutive viewpoints."""
     delta_rho: bool = True
     """Centre-distance fallback when both u_t^max and u_{t+1} are 0."""
+    advantage_scale: str = "group"
+    """What divides the group-centred returns: each ``group``'s std (SPEC §9) or one scale for the
+    ``batch`` (ours: the group std is blind to λ in groups whose views change nothing)."""
     gain_over: str = "best"
     """What a view's gain is measured against: ``best`` IoU so far (SPEC §9) or the ``last``
     answer's (ours: the return then telescopes to final IoU - first IoU - costs, the
@@ -225,7 +230,7 @@ def update(policy: ActionPolicy, ref: ActionPolicy, batch: dict, cfg: GRPOConfig
     with torch.no_grad():
         logp_old = policy.evaluate(s, o, a, v0, actions=act).log_prob
         logp_ref = ref.evaluate(s, o, a, v0, actions=act).log_prob
-    adv = group_standardize(batch["returns"], batch["group"]).to(logp_old.dtype)
+    adv = advantages(batch["returns"], batch["group"], cfg.advantage_scale).to(logp_old.dtype)
     passes = []
     for p in range(cfg.update_passes):
         loss, logs = grpo_loss(policy.evaluate(s, o, a, v0, actions=act).log_prob, logp_old, logp_ref, adv,
@@ -263,6 +268,9 @@ def train_grpo(cfg: GRPOConfig, ctx: DistContext | None = None, progress: bool =
     """Train (or resume) one GRPO run; returns the run folder."""
     if cfg.gain_over not in GAIN_OVER:
         raise UserError(f"--gain-over must be one of {', '.join(GAIN_OVER)} (got {cfg.gain_over!r})")
+    if cfg.advantage_scale not in ADVANTAGE_SCALES:
+        raise UserError(f"--advantage-scale must be one of {', '.join(ADVANTAGE_SCALES)} "
+                        f"(got {cfg.advantage_scale!r})")
     ctx = ctx or init_distributed()
     run = Path(cfg.out)
     key = run_key(cfg)

@@ -40,6 +40,36 @@ def group_standardize(returns: torch.Tensor, group: torch.Tensor, eps: float = A
     return adv.to(returns.dtype)
 
 
+def batch_scaled(returns: torch.Tensor, group: torch.Tensor, eps: float = ADV_EPS) -> torch.Tensor:
+    """Advantages A = (R - mean_g) / (s + eps) (ours): the group's mean as the baseline, as in
+    :func:`group_standardize`, but one scale ``s`` for the whole rollout batch, the root mean
+    square of the centred returns over every decision (REINFORCE++'s global normalization with
+    GRPO's group baseline).  (N,) float, (N,) long -> (N,) float (dtype of ``returns``).
+
+    Why: the group std makes every group's advantages unit-sized, so in a group whose views
+    change no IoU, returns that differ only by λ per view give the same advantages at any λ:
+    the policy cannot read the price of a view there, and those groups outvote the few where a
+    view pays.  One scale for the batch keeps each group's weight in proportion to what is at
+    stake in it.
+    """
+    if returns.numel() == 0:
+        return returns.clone()
+    mean, _, inverse = _group_stats(returns, group)
+    centred = returns.to(torch.float64) - mean[inverse]
+    return (centred / (centred.pow(2).mean().sqrt() + eps)).to(returns.dtype)
+
+
+ADVANTAGE_SCALES = {"group": group_standardize, "batch": batch_scaled}
+"""``GRPOConfig.advantage_scale``: ``group`` = SPEC §9, ``batch`` = ours."""
+
+
+def advantages(returns: torch.Tensor, group: torch.Tensor, scale: str = "group") -> torch.Tensor:
+    """Advantages of flat returns-to-go (N,) by group (N,): ``scale`` one of :data:`ADVANTAGE_SCALES`."""
+    if scale not in ADVANTAGE_SCALES:
+        raise ValueError(f"unknown advantage scale {scale!r}: one of {', '.join(ADVANTAGE_SCALES)}")
+    return ADVANTAGE_SCALES[scale](returns, group)
+
+
 def zero_variance_share(returns: torch.Tensor, group: torch.Tensor, tol: float = 1e-12) -> float:
     """Share of groups whose pooled returns have (numerically) zero variance: no learning signal."""
     if returns.numel() == 0:

@@ -26,7 +26,8 @@ NOT_KEYED = {"resume"}
 # default they stay out of a run's key, so the runs made before them stay valid
 KEYED_WHEN_SET = {"mv_gate": False, "pose_prior": False, "epipolar": False, "ambiguous_share": 0.0,
                   "view_tracks": 0.0, "view_target": "oracle", "view_tau": 0.01, "gain_over": "best",
-                  "view_frame": "absolute", "stop_target": "oracle", "stop_cost": None}
+                  "view_frame": "absolute", "stop_target": "oracle", "stop_cost": None,
+                  "advantage_scale": "group"}
 
 
 def without_unset(settings: dict) -> dict:
