@@ -136,14 +136,16 @@ class GRPOConfig:
     resume: bool = False
 
 
-# demo: the paper's lr 1e-5.  At 1e-3 (the demo's rate before) every seed's policy learned to
-# stop at once within ~8 iterations (1.00-1.01 views on test), giving back what SFT's views won;
-# at 1e-5 it sheds views gradually and the val rule keeps SFT's mIoU at fewer views (README)
+# demo (ours): one scale per rollout batch and lr 1e-4, chosen on val over the three seeds by the
+# mean over lam = 0 / 0.01 / 0.1 of the selected checkpoint's val return minus SFT's (README,
+# "GRPO's advantage scale").  With each group's std (SPEC, the paper's lr 1e-5) 60 iterations
+# barely move the SFT policy (1.88 views left at lam = 0.1); at lr 1e-4 they shed every second
+# view at lam = 0.01 as at 0.1 (1.04 views, seed 0), the group std being blind to the price
 PRESETS: dict[str, GRPOConfig] = {
     "tiny": GRPOConfig(epochs=1, group=4, episodes_per_batch=2, max_episodes=8, lr=3e-3, val_every=2,
-                       val_max_episodes=8),
+                       val_max_episodes=8, advantage_scale="batch"),
     "demo": GRPOConfig(epochs=2, group=32, episodes_per_batch=8, max_episodes=240, val_every=10,
-                       val_max_episodes=300),
+                       val_max_episodes=300, advantage_scale="batch", lr=1e-4),
     "paper": GRPOConfig(epochs=2, group=32, episodes_per_batch=8, lr=1e-5, val_every=50),
 }
 PRESETS["large"] = PRESETS["paper"]
