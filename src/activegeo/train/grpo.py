@@ -139,8 +139,8 @@ class GRPOConfig:
 # demo (ours): one scale per rollout batch and lr 1e-4, chosen on val over the three seeds by the
 # mean over lam = 0 / 0.01 / 0.1 of the selected checkpoint's val return minus SFT's (README,
 # "GRPO's advantage scale").  With each group's std (SPEC, the paper's lr 1e-5) 60 iterations
-# barely move the SFT policy (1.88 views left at lam = 0.1); at lr 1e-4 they shed every second
-# view at lam = 0.01 as at 0.1 (1.04 views, seed 0), the group std being blind to the price
+# barely move the SFT policy (1.67-1.88 val views left at lam = 0.1); at lr 1e-4 they shed every second
+# view at lam = 0.01 as at 0.1 (1.04 / 1.32 / 1.11 val views), the group std being blind to the price
 PRESETS: dict[str, GRPOConfig] = {
     "tiny": GRPOConfig(epochs=1, group=4, episodes_per_batch=2, max_episodes=8, lr=3e-3, val_every=2,
                        val_max_episodes=8, advantage_scale="batch"),

@@ -42,8 +42,8 @@ def group_standardize(returns: torch.Tensor, group: torch.Tensor, eps: float = A
 
 def batch_scaled(returns: torch.Tensor, group: torch.Tensor, eps: float = ADV_EPS) -> torch.Tensor:
     """Advantages A = (R - mean_g) / (s + eps) (ours): the group's mean as the baseline, as in
-    :func:`group_standardize`, but one scale ``s`` for the whole rollout batch, the root mean
-    square of the centred returns over every decision (REINFORCE++'s global normalization with
+    :func:`group_standardize`, but one scale ``s`` for the whole rollout batch (each process's,
+    under DDP), the root mean square of the centred returns over every decision (REINFORCE++'s global normalization with
     GRPO's group baseline).  (N,) float, (N,) long -> (N,) float (dtype of ``returns``).
 
     Why: the group std makes every group's advantages unit-sized, so in a group whose views
