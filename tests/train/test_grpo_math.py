@@ -53,6 +53,7 @@ def test_group_std_cannot_see_the_price_of_a_view_and_batch_scaling_can():
     views = torch.tensor([1.0, 2.0, 3.0, 1.0, 2.0, 2.0])
     gain = torch.tensor([0.0, 0.0, 0.0, 0.0, 0.2, 0.2])
     g = torch.tensor([0, 0, 0, 1, 1, 1])
+
     def at(lam, scale):
         return advantages(gain - lam * (views - 1), g, scale)
 
