@@ -134,7 +134,7 @@ def plot(path, own, frontier, compared, refs) -> None:
         ax.plot(v, m, "s", label=name.rstrip("/").split("/")[-1])
     ax.set_xlabel("avg views")
     ax.set_ylabel("mIoU")
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, loc="lower right")
     fig.tight_layout()
     tmp = f"{path}.tmp.png"
     fig.savefig(tmp, dpi=120)
