@@ -29,20 +29,21 @@ from bench_localizer import add_prior_flags, episode_probe_parser, open_episode_
 from activegeo.eval.metrics import paired_difference
 from activegeo.eval.run import evaluate
 from activegeo.policy.checkpoint import load_trained_policy
+from activegeo.policy.policy import expected_gain_stop
 from activegeo.rollout.engine import STOP, Decision, StepContext
 from activegeo.rollout.policies import LearnedPolicy, initial_views
 
 
 class ExpectedGainStop:
-    """The greedy view head of ``policy``; Stop iff ``view_tau * max logit <= cost``."""
+    """The greedy view head of ``policy``; Stop by :func:`~activegeo.policy.policy.expected_gain_stop`."""
 
     def __init__(self, policy, view_tau: float, cost: float):
         self.policy, self.view_tau, self.cost = policy, view_tau, cost
 
     def decide(self, ctx: StepContext) -> Decision:
         out = self.policy.evaluate(ctx.state, ctx.observed, ctx.available, initial_views(ctx), greedy=True)
-        gain, best = out.view_logits.max(-1)  # -inf where no view is left: Stop
-        return Decision(torch.where(self.view_tau * gain > self.cost, best + 1, torch.full_like(best, STOP)))
+        stop = expected_gain_stop(out.view_logits, self.view_tau, self.cost)
+        return Decision(torch.where(stop, torch.full_like(stop, STOP, dtype=torch.long), out.view_logits.argmax(-1) + 1))
 
 
 def finals(records) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str]]:

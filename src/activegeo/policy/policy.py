@@ -207,6 +207,13 @@ def _joint(stop_logit: torch.Tensor, view: torch.Tensor) -> torch.Tensor:
     return torch.cat([log_stop, log_cont], dim=-1)
 
 
+def expected_gain_stop(view_logits: torch.Tensor, view_tau: float, stop_cost: float) -> torch.Tensor:
+    """Stop where the view head's expected gain of its best selectable view, ``view_tau * max
+    logit``, is at most ``stop_cost`` (ours): (B, M) gain logits (-inf where not selectable) ->
+    (B,) bool; a row with no selectable view stops.  The target ``--stop-target gain`` teaches."""
+    return view_tau * view_logits.amax(1) <= stop_cost
+
+
 def sft_loss(
     policy: ActionPolicy,
     state: torch.Tensor,
@@ -243,7 +250,7 @@ def sft_loss(
     if stop_cost is not None:
         if view_gain is None:
             raise ValueError("stop_cost needs view_gain: the stop target is the view head's expected gain")
-        stop = view_tau * view.detach().amax(1) <= stop_cost  # no selectable view: -inf, Stop
+        stop = expected_gain_stop(view.detach(), view_tau, stop_cost)
     else:
         stop = actions == 0
     stop_target = stop.to(stop_logit.dtype)
