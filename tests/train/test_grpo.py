@@ -124,6 +124,37 @@ def test_batch_advantage_scale_trains_another_policy_under_its_own_key(tiny_data
     assert not (tmp_path / "bad").exists()
 
 
+def test_keep_sft_lets_the_sft_policy_win_the_selection_under_its_own_key(tiny_dataset, tiny_localizer, sft_run,
+                                                                           tmp_path):
+    # lr 0: every checkpoint is the SFT policy, so each val return ties with step 0's and the tie
+    # goes to the earlier entry, the SFT policy itself
+    base = dataclasses.replace(preset("tiny"), sft=str(sft_run), localizer=str(tiny_localizer), data=str(tiny_dataset),
+                               lr=0.0)
+    kept = dataclasses.replace(base, out=str(tmp_path / "kept"), keep_sft=True)
+    train_grpo(kept, progress=False)
+    m = json.loads((tmp_path / "kept" / "metrics.json").read_text())
+    assert [h["step"] for h in m["history"]] == [0, 2, 4]
+    assert {k: v for k, v in m["history"][0].items() if k != "step"} == m["sft_val"]
+    assert m["selected_step"] == 0
+    best, _ = load_trained_policy(tmp_path / "kept")
+    sft, _ = load_trained_policy(sft_run)
+    assert all(torch.equal(a, b) for a, b in zip(best.state_dict().values(), sft.state_dict().values(), strict=True))
+    plain = dataclasses.replace(base, out=str(tmp_path / "plain"))
+    train_grpo(plain, progress=False)
+    assert json.loads((tmp_path / "plain" / "metrics.json").read_text())["selected_step"] == 2  # not a candidate
+    keys = [json.loads((tmp_path / r / "run.json").read_text()) for r in ("kept", "plain")]
+    assert keys[0]["settings"]["keep_sft"] is True and "keep_sft" not in keys[1]["settings"]
+    assert keys[0]["key"] != keys[1]["key"]
+
+
+def test_selection_with_the_sft_policy_as_step_0():
+    sft = {"step": 0, "miou": 0.622, "avg_views": 2.0}
+    worse = [{"step": 10, "miou": 0.615, "avg_views": 1.7}, {"step": 20, "miou": 0.610, "avg_views": 1.3}]
+    assert select_entry([sft, *worse], sft_views=2.0, lam=0.01)["step"] == 0  # 0.612 against 0.608 / 0.607
+    better = [{"step": 10, "miou": 0.620, "avg_views": 1.5}]  # 0.615
+    assert select_entry([sft, *better], sft_views=2.0, lam=0.01)["step"] == 10
+
+
 def test_selection_keeps_views_at_most_the_sft_policys():
     history = [{"step": 10, "miou": 0.40, "avg_views": 2.2}, {"step": 20, "miou": 0.38, "avg_views": 1.6},
                {"step": 30, "miou": 0.37, "avg_views": 1.4}]

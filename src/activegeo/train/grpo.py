@@ -24,7 +24,11 @@ continues from it) and the greedy policy runs closed-loop on ``val``.  Selection
 SFT policy's (measured on the same val episodes before training), the best val return the
 run's costs define, mIoU - lam * (avg views - 1) - lam_move * avg degrees flown (ties -> fewer
 views; at lam = 0 the best mIoU); when none qualifies, the one with the fewest views (ties ->
-higher mIoU).
+higher mIoU).  With ``--keep-sft`` (ours, off by default) the SFT policy itself competes as
+step 0 with its val metrics, so ``best`` is the SFT policy unless a GRPO checkpoint's val
+return beats it: on a benchmark where GRPO's updates cost mIoU, the run gives back its start
+instead of its least bad checkpoint.  It protects as far as val measures: select on every val
+episode (``--val-max-episodes``) for that.
 """
 
 from __future__ import annotations
@@ -133,6 +137,8 @@ class GRPOConfig:
     """With the pose prior, also search each later view along the prompt's epipolar band
     (ours: the prompt's ray seen from that view, ``PosePrior.view_log_prior``)."""
     view_tracks: float = 0.0
+    keep_sft: bool = False
+    """Let the SFT policy compete in the selection as step 0 (ours; module docstring)."""
     resume: bool = False
 
 
@@ -319,10 +325,15 @@ def train_grpo(cfg: GRPOConfig, ctx: DistContext | None = None, progress: bool =
     else:
         sft_val = closed_loop(loc, tok, val, val_eps, ref, cfg.val_prompt, val_cache, ctx, cfg.eval_batch,
                               precision, cfg.pose_prior, cfg.epipolar, cfg.view_tracks)
+        if cfg.keep_sft:
+            history.append({"step": 0, **sft_val})
     if ctx.is_main:
         run.mkdir(parents=True, exist_ok=True)
         save_run(run, cfg, key, world_size=ctx.world_size, sft_val=sft_val, policy=policy.cfg,
                  precision_resolved=precision)
+        if found is None and cfg.keep_sft:  # best = the SFT policy until a checkpoint beats it
+            record_selection(run, policy, history, history[0], "sft+grpo", cfg.val_prompt,
+                             extra={"sft_val": sft_val})
     cache = FeatureCache(loc, train, ctx.device, precision=precision)
     with training_loop(run, ctx, start, total, "train grpo", progress) as (bar, logger):
         for it in bar:
