@@ -185,3 +185,5 @@ def test_two_process_gloo_run(tiny_dataset, tiny_localizer, sft_run, tmp_path, m
     assert json.loads((out / "run.json").read_text())["world_size"] == 2
     rows = _log(out)
     assert len(rows) == 2 and all(math.isfinite(r["charts/reward_mean"]) for r in rows)
+    sft_val = json.loads((out / "metrics.json").read_text())["sft_val"]
+    assert f"(the SFT policy: {sft_val['miou']:.4f}, {sft_val['avg_views']:.3f})" in proc.stdout

@@ -100,10 +100,12 @@ def _report_oracle(cfg, s: dict) -> None:
 
 
 def _print_selection(name: str, run) -> None:
-    """The selected checkpoint of an SFT or GRPO run."""
+    """The selected checkpoint of an SFT or GRPO run (GRPO's beside its SFT policy's val figures)."""
     m = read_json(Path(run) / "metrics.json")
+    start = m.get("sft_val")
+    against = f" (the SFT policy: {start['miou']:.4f}, {start['avg_views']:.3f})" if start else ""
     print(f"{name} run: {run}; selected step {m['selected_step']}: val mIoU {m['miou']:.4f}, "
-          f"avg views {m['avg_views']:.3f} (policy in {Path(run) / 'best'})")
+          f"avg views {m['avg_views']:.3f}{against} (policy in {Path(run) / 'best'})")
 
 
 def _report_track_head(cfg, run) -> None:
@@ -144,6 +146,8 @@ def register(subparsers) -> None:
     _add_trainer(
         sub, "grpo", "activegeo.train.grpo", "GRPOConfig", "train_grpo", lambda cfg, run: _print_selection("grpo", run),
         help="cost-aware GRPO refinement of an SFT policy",
-        description="Groups of sampled trajectories per initial episode, gain-cost rewards, pooled group "
-        "standardization, clipped surrogate + k3 KL to the SFT policy (SPEC §9). OUT/best holds the best "
-        "val mIoU among checkpoints with no more val views than the SFT policy.")
+        description="Groups of sampled trajectories per initial episode, gain-cost rewards, group-centred "
+        "returns scaled by each group's std (SPEC §9) or one scale per rollout batch (--advantage-scale), "
+        "clipped surrogate + k3 KL to the SFT policy. OUT/best holds the best val return mIoU - lam * "
+        "(views - 1) among checkpoints with no more val views than the SFT policy; with --keep-sft the "
+        "SFT policy itself competes as step 0.")
