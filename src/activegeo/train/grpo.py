@@ -332,8 +332,7 @@ def train_grpo(cfg: GRPOConfig, ctx: DistContext | None = None, progress: bool =
         save_run(run, cfg, key, world_size=ctx.world_size, sft_val=sft_val, policy=policy.cfg,
                  precision_resolved=precision)
         if found is None and cfg.keep_sft:  # best = the SFT policy until a checkpoint beats it
-            record_selection(run, policy, history, history[0], "sft+grpo", cfg.val_prompt,
-                             extra={"sft_val": sft_val})
+            _record_best(run, policy, history, sft_val, cfg)
     cache = FeatureCache(loc, train, ctx.device, precision=precision)
     with training_loop(run, ctx, start, total, "train grpo", progress) as (bar, logger):
         for it in bar:
@@ -360,11 +359,16 @@ def train_grpo(cfg: GRPOConfig, ctx: DistContext | None = None, progress: bool =
     return run
 
 
+def _record_best(run: Path, policy, history: list[dict], sft_val: dict, cfg: GRPOConfig) -> None:
+    """Apply :func:`select_entry` to ``history``; ``policy`` becomes ``best`` if its entry (the newest) wins."""
+    best = select_entry(history, sft_val["avg_views"], cfg.lam, cfg.lam_move)
+    record_selection(run, policy, history, best, "sft+grpo", cfg.val_prompt, extra={"sft_val": sft_val})
+
+
 def _save(run: Path, policy, opt, sched, history, sft_val, cfg: GRPOConfig, step: int, total: int,
           ctx: DistContext) -> None:
     if ctx.is_main:
-        best = select_entry(history, sft_val["avg_views"], cfg.lam, cfg.lam_move)
-        record_selection(run, policy, history, best, "sft+grpo", cfg.val_prompt, extra={"sft_val": sft_val})
+        _record_best(run, policy, history, sft_val, cfg)
         folder = checkpoint_dir(run, step)
         policy.save(folder, extra={"iteration": step, "val": history[-1]})
         save_training_state(folder, step, opt, sched, extra={"history": history, "sft_val": sft_val})
