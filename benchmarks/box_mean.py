@@ -1,15 +1,16 @@
-"""The answer after k views as the mean of the steps' boxes on the same object (ours; a lead).
+"""The answer after k views as the mean of the steps' decodes on the same object, against the latest decode.
 
     python benchmarks/box_mean.py --runs runs/demo/eval/test-PBL-fixed2 runs/demo/eval/test-PBL-sft \
         [--overlap 0.3 0.5 0.7]
 
-Reads evaluation folders' ``episodes.jsonl`` (any policy: the box after every observation,
-xyxy satellite pixels, and the ground-truth box).  The engine answers with its last box; here
-the answer is the mean of every step's box that overlaps the last one by IoU >= ``--overlap``
-(the last box always does), so decodes of the same object from several views average out
-their noise while a step on a look-alike is left out.  No ground truth enters the answer.
-Per run and threshold: mIoU, and the paired difference against the last box with its 95%
-interval clustered by scene.
+Reads evaluation folders' ``episodes.jsonl`` (any policy): the localizer's own decode after
+every observation (``decodes``, kept when the localizer answers with the same-object mean,
+``Localizer.set_answer_overlap``; otherwise ``boxes``, which then are the decodes), xyxy
+satellite pixels, and the ground-truth box.  Per run and threshold: the mIoU of the mean of
+every step's decode that overlaps the latest one by IoU >= ``--overlap`` (the latest always
+does; no ground truth enters it), and its paired difference against the latest decode alone,
+with the 95% interval clustered by scene.  On an evaluation of a localizer with the rule, the
+policy's flights were chosen with it; the pairing holds for fixed-k's views.
 """
 
 from __future__ import annotations
@@ -21,18 +22,17 @@ from pathlib import Path
 import numpy as np
 
 from activegeo.eval.metrics import paired_difference
-from activegeo.geometry.boxes import iou
+from activegeo.geometry.boxes import iou, same_object_mean
 
 
-def same_object_mean(boxes: list[list[float]], overlap: float) -> np.ndarray:
-    """(4,) xyxy: the mean of the boxes (T, 4) whose IoU with the last one is >= ``overlap``."""
-    b = np.asarray(boxes, dtype=np.float64)
-    return b[iou(b, b[-1:]) >= overlap].mean(axis=0)
+def own_decodes(record: dict) -> np.ndarray:
+    """(T, 4) xyxy: the localizer's decode after every observation of one episode row."""
+    return np.asarray(record.get("decodes") or record["boxes"], dtype=np.float64)
 
 
 def score(records: list[dict], overlap: float) -> np.ndarray:
-    """(N,) IoU against the ground truth of each episode's same-object mean box."""
-    answers = np.stack([same_object_mean(r["boxes"], overlap) for r in records])
+    """(N,) IoU against the ground truth of each episode's same-object mean of its decodes."""
+    answers = np.stack([same_object_mean(b[:-1], b[-1], overlap) for b in map(own_decodes, records)])
     return iou(answers, np.asarray([r["gt_box"] for r in records], dtype=np.float64))
 
 
@@ -40,12 +40,13 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--runs", nargs="+", required=True, help="evaluation folders (each holds episodes.jsonl)")
     ap.add_argument("--overlap", nargs="+", type=float, default=[0.3, 0.5, 0.7],
-                    help="IoU with the last box from which a step's box joins the mean")
+                    help="IoU with the latest decode from which a step's decode joins the mean")
     args = ap.parse_args()
-    print(f"{'run':<34} {'views':>5} {'last box':>8} " + " ".join(f"{'mean, IoU >= ' + str(t):>33}" for t in args.overlap))
+    print(f"{'run':<34} {'views':>5} {'latest':>8} " + " ".join(f"{'mean, IoU >= ' + str(t):>33}" for t in args.overlap))
     for run in args.runs:
         records = [json.loads(line) for line in (Path(run) / "episodes.jsonl").read_text().splitlines()]
-        last = np.asarray([r["ious"][-1] for r in records])
+        last = iou(np.stack([own_decodes(r)[-1] for r in records]),
+                   np.asarray([r["gt_box"] for r in records], dtype=np.float64))
         scenes = [r["scene"] for r in records]
         cells = []
         for t in args.overlap:

@@ -64,6 +64,12 @@ def test_the_demo_trains_stage_1_and_the_policies_and_evaluates_with_the_pose_pr
         assert cfg(f"runs/{run}/train_config.json")["localizer"] == str(demo_dir / "runs" / "track-head"), run
     assert c["localizer"] == str(demo_dir / "runs" / "track-head")
     assert cfg("eval/test-PBL-multiview-fixed1/eval_config.json")["localizer"] == str(demo_dir / "runs" / "multiview")
+    # the track-head run answers with the same-object mean: the active rows keep each step's own decode beside it
+    assert head["answer_overlap"] == 0.3 and cfg("runs/track-head/ckpt-0000060/config.json")["config"]["answer_overlap"] == 0.3
+    rows = [json.loads(x) for x in (demo_dir / "eval" / "test-PBL-fixed2" / "episodes.jsonl").read_text().splitlines()]
+    assert all(len(r["decodes"]) == len(r["boxes"]) == 2 and r["boxes"][0] == r["decodes"][0] for r in rows)
+    assert not any("decodes" in json.loads(x) for x in
+                   (demo_dir / "eval" / "test-PBL-passive" / "episodes.jsonl").read_text().splitlines())
 
 
 def test_demo_rerun_skips_every_stage(demo_dir, capsys):

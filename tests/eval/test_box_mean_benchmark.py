@@ -1,4 +1,4 @@
-"""``benchmarks/box_mean.py``: the same-object mean by hand, and the script on a written folder."""
+"""``benchmarks/box_mean.py``: the same-object mean of the decodes by hand, and the script on a written folder."""
 
 from __future__ import annotations
 
@@ -26,11 +26,12 @@ def box_mean():
 
 
 def test_the_same_object_mean_by_hand(box_mean):
-    np.testing.assert_allclose(box_mean.same_object_mean(RECORDS[0]["boxes"], 0.3), [1, 0, 11, 10])
-    np.testing.assert_allclose(box_mean.same_object_mean(RECORDS[0]["boxes"], 0.7), [2, 0, 12, 10])  # IoU 80/120
-    np.testing.assert_allclose(box_mean.same_object_mean(RECORDS[1]["boxes"], 0.3), [0, 0, 10, 10])
-    np.testing.assert_allclose(box_mean.same_object_mean(RECORDS[1]["boxes"], 0.0), [25, 25, 35, 35])  # no test
     np.testing.assert_allclose(box_mean.score(RECORDS, 0.3), [1.0, 1.0])
+    np.testing.assert_allclose(box_mean.score(RECORDS, 0.7), [90 / 110, 1.0])  # IoU 80/120: "a" answers alone
+    # a localizer with the rule keeps its own decodes beside its answers: those are what is averaged
+    answered = {**RECORDS[0], "boxes": [[0, 0, 10, 10], [1, 0, 11, 10]], "decodes": RECORDS[0]["boxes"]}
+    np.testing.assert_allclose(box_mean.own_decodes(answered), RECORDS[0]["boxes"])
+    np.testing.assert_allclose(box_mean.score([answered], 0.7), [90 / 110])
 
 
 def test_the_script_prints_each_threshold_against_the_last_box(tmp_path):

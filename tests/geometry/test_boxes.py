@@ -71,3 +71,21 @@ def test_centre_distance_clip_inside():
     assert B.is_inside(np.array([0.0, 0.0, 128.0, 128.0]), 128, 128)
     assert not B.is_inside(np.array([10.0, 0.0, 5.0, 8.0]), 128, 128)
     assert not B.is_inside(np.array([0.0, 0.0, 129.0, 8.0]), 128, 128)
+
+
+def test_same_object_mean_by_hand_leaves_the_look_alike_out():
+    latest = np.array([10.0, 10.0, 20.0, 20.0])
+    history = np.array([[12.0, 10.0, 22.0, 20.0],  # IoU 8/12 = 0.667 with the latest: joins
+                        [40.0, 40.0, 50.0, 50.0],  # a look-alike elsewhere: IoU 0, stays out
+                        [11.0, 11.0, 21.0, 21.0]])  # IoU 81/119 = 0.681: joins
+    expected = np.array([11.0, 10.333333333333334, 21.0, 20.333333333333332])
+    np.testing.assert_allclose(B.same_object_mean(history, latest, 0.3), expected)
+    # the latest box always joins; above both overlaps it answers alone
+    np.testing.assert_allclose(B.same_object_mean(history, latest, 0.7), latest)
+    # invalid history rows (padding) never join, whatever they hold
+    valid = np.array([True, True, False])
+    np.testing.assert_allclose(B.same_object_mean(history, latest, 0.3, valid), [11.0, 10.0, 21.0, 20.0])
+    # torch and batched: one row per episode
+    t = B.same_object_mean(torch.tensor(np.stack([history, history])), torch.tensor(np.stack([latest, latest])),
+                            0.3, torch.tensor([[True, True, True], [True, True, False]]))
+    np.testing.assert_allclose(t.numpy(), [expected, [11.0, 10.0, 21.0, 20.0]])

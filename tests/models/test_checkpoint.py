@@ -90,3 +90,21 @@ def test_other_kind_rejected(tmp_path):
         load_localizer(tmp_path / "pol")
     meta, state, tok = read_checkpoint(tmp_path / "pol", "policy")
     assert meta["config"] == {"hidden": 2} and set(state) == {"weight", "bias"} and tok is None
+
+
+def test_the_answer_overlap_travels_with_the_checkpoint_and_a_bad_one_is_refused(tmp_path):
+    loc = tiny_localizer()
+    assert loc.answer_overlap is None and "answer_overlap" not in loc.config
+    loc.set_answer_overlap(0.3)
+    save_localizer(tmp_path / "ck", loc)
+    loaded, _, _ = load_localizer(tmp_path / "ck")
+    assert loaded.answer_overlap == 0.3 and loaded.config["answer_overlap"] == 0.3
+    loaded.set_answer_overlap(None)  # back to the latest decode: the config forgets it
+    assert loaded.answer_overlap is None and "answer_overlap" not in loaded.config
+    with pytest.raises(ValueError, match=r"\(0, 1\]"):
+        loc.set_answer_overlap(1.5)
+    cfg = json.loads((tmp_path / "ck" / "config.json").read_text())
+    cfg["config"]["answer_overlap"] = 0.0
+    (tmp_path / "ck" / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(UserError, match=r"config\.json.*answer's overlap"):
+        load_localizer(tmp_path / "ck")

@@ -1,5 +1,6 @@
 import copy
 
+import numpy as np
 import pytest
 import torch
 
@@ -161,3 +162,58 @@ def test_engine_rejects_an_observed_view():
 
     with pytest.raises(ValueError, match="observed or unavailable"):
         run_episodes(loc, cache, eps, prompt, Repeat(), SAT)
+
+
+class Fly:
+    """Fly to ``views`` in order, then stop."""
+
+    def __init__(self, views):
+        self.views = views
+
+    def decide(self, ctx):
+        step = int(ctx.step[0])
+        return torch.tensor([self.views[step - 1] if step <= len(self.views) else 0])
+
+
+def _px(cxcywh):
+    return (bx.cxcywh_to_xyxy(torch.tensor(cxcywh, dtype=torch.float32).double()) * SAT).tolist()
+
+
+def test_same_object_answer_averages_the_decodes_and_leaves_a_look_alike_out():
+    gt = (0.5, 0.5, 0.2, 0.2)
+    left, right, look_alike = (0.52, 0.5, 0.2, 0.2), (0.48, 0.5, 0.2, 0.2), (0.8, 0.8, 0.1, 0.1)
+    loc, cache, eps, prompt = _scripted_world([left, right, look_alike, left], gt)
+    plain = run_episodes(loc, cache, eps, prompt, Fly([2, 3, 4]), SAT)[0]
+    np.testing.assert_allclose(plain.boxes, [_px(b) for b in (left, right, look_alike, left)], rtol=1e-6)
+    assert plain.decodes == [] and "decodes" not in plain.to_json()
+    loc.answer_overlap = 0.3
+    rec = run_episodes(loc, cache, eps, prompt, Fly([2, 3, 4]), SAT)[0]
+    assert rec.decodes == plain.boxes and rec.to_json()["decodes"] == plain.boxes
+    assert rec.boxes[0] == plain.boxes[0]  # one view: the decode itself
+    # two decodes of the target, one either side: their mean is the target
+    assert rec.boxes[1] == pytest.approx(_px(gt)) and rec.ious[1] == pytest.approx(1.0, abs=1e-6)
+    assert rec.boxes[2] == pytest.approx(_px(look_alike))  # no earlier decode overlaps the look-alike
+    # back on the target: the three target decodes, not the look-alike
+    np.testing.assert_allclose(rec.boxes[3], (np.array(_px(left)) * 2 + _px(right)) / 3, rtol=1e-6)
+    assert rec.ious[3] == pytest.approx(float(bx.iou(torch.tensor(rec.boxes[3]), torch.tensor(_px(gt)))))
+
+
+def test_the_oracle_s_look_ahead_scores_the_same_object_answer():
+    gt = (0.5, 0.5, 0.2, 0.2)
+    left, right = (0.52, 0.5, 0.2, 0.2), (0.48, 0.5, 0.2, 0.2)
+    loc, cache, eps, prompt = _scripted_world([left, right, left], gt)
+    loc.answer_overlap = 0.3
+    seen = []
+
+    class Spy:
+        privileged = True
+
+        def decide(self, ctx):
+            cand = torch.tensor([[2, 3]])
+            seen.append(ctx.privileged.lookahead(cand, torch.ones_like(cand, dtype=torch.bool))[0].tolist())
+            return torch.zeros(1, dtype=torch.long)
+
+    run_episodes(loc, cache, eps, prompt, Spy(), SAT)
+    # view 2's decode alone scores IoU(right, gt); with the first decode it answers the target itself
+    assert seen[0][0] == pytest.approx(1.0, abs=1e-6)
+    assert seen[0][1] == pytest.approx(float(bx.iou(torch.tensor(_px(left)), torch.tensor(_px(gt)))))

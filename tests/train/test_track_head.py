@@ -14,6 +14,7 @@ from activegeo.models.feature_cache import FeatureCache
 from activegeo.models.reid import point_cell
 from activegeo.models.track_head import TrackHead
 from activegeo.rollout.policies import FixedKPolicy
+from activegeo.train.common import input_identity, run_key
 from activegeo.train.oracle import episode_prompt_specs
 from activegeo.train.track_head import fit_head, later_view_pairs, preset, top1, train_track_head
 from activegeo.utils.errors import UserError
@@ -76,6 +77,24 @@ def test_the_run_is_the_localizer_with_a_head_no_worse_on_held_out_pairs(head_ru
     # step 0 is the plain match, so the kept weights never score below it on the held-out pairs
     assert m["heldout_top1_head"] >= m["heldout_top1_match"]
     assert m["kept_step"] % cfg.check_every == 0 or m["kept_step"] == cfg.steps
+    # the run answers with the same-object mean by default; the multi-view run it reads does not
+    assert cfg.answer_overlap == 0.3 and loc.answer_overlap == 0.3 and plain.answer_overlap is None
+
+
+def test_answer_overlap_0_is_the_latest_decode_and_keeps_the_earlier_runs_key(head_run, tmp_path):
+    cfg, run = head_run
+    paper = train_track_head(dataclasses.replace(cfg, answer_overlap=0.0, out=str(tmp_path / "last")), progress=False)
+    loc, _, _ = load_trained_localizer(paper)
+    assert loc.answer_overlap is None
+    # the same weights: the rule changes no number the head learns
+    assert (read_json(model_dir(paper) / "config.json")["weights_sha256"]
+            == read_json(model_dir(run) / "config.json")["weights_sha256"])
+    # every stage after it sees two localizers: its results are never reused across the rule
+    assert input_identity(run) == input_identity(paper) + "+answer_overlap=0.3"
+    assert "answer_overlap" not in run_key(dataclasses.replace(cfg, answer_overlap=0.0))["settings"]
+    assert run_key(cfg)["settings"]["answer_overlap"] == 0.3
+    with pytest.raises(UserError, match="answer-overlap"):
+        train_track_head(dataclasses.replace(cfg, answer_overlap=2.0, out=str(tmp_path / "bad")), progress=False)
 
 
 def test_the_run_is_deterministic_reused_and_refuses_to_be_overwritten(head_run, tmp_path):

@@ -112,7 +112,9 @@ def _report_track_head(cfg, run) -> None:
     m = read_json(Path(run) / "metrics.json")
     print(f"track head: {m['pairs']} later views of {m['episodes']} train episodes; held-out top-1 cell "
           f"{m['heldout_top1_match']:.3f} (match) -> {m['heldout_top1_head']:.3f} (head, step {m['kept_step']}); "
-          f"localizer with its head in {run}")
+          f"localizer with its head in {run}; it answers with "
+          + (f"the mean of the decodes on the same object (IoU >= {cfg.answer_overlap})" if cfg.answer_overlap
+             else "the latest decode"))
 
 
 def register(subparsers) -> None:

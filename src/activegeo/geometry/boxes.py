@@ -92,6 +92,19 @@ def iou(a: ArrayLike, b: ArrayLike, eps: float = 1e-9) -> ArrayLike:
     return inter / (union + eps)
 
 
+def same_object_mean(history: ArrayLike, latest: ArrayLike, overlap: float, valid: ArrayLike | None = None) -> ArrayLike:
+    """The mean of ``latest`` (..., 4) and the boxes of ``history`` (..., T, 4) that overlap it
+    by IoU >= ``overlap`` (xyxy, any one unit) -> (..., 4).  ``valid`` (..., T) bool marks the
+    history's real boxes (None = all).  Decodes of one object from several views average out
+    their noise; a box on another object (IoU below ``overlap``) stays out of the mean."""
+    join = iou(history, latest[..., None, :]) >= overlap
+    if valid is not None:
+        join = join & valid
+    weight = join.to(history.dtype) if isinstance(history, torch.Tensor) else join.astype(history.dtype)
+    total = (history * weight[..., None]).sum(-2) + latest
+    return total / (weight.sum(-1) + 1)[..., None]
+
+
 def giou(a: ArrayLike, b: ArrayLike, eps: float = 1e-9) -> ArrayLike:
     """Element-wise generalized IoU of xyxy boxes, (..., 4) -> (...), in [-1, 1]."""
     inter, union = _inter_union(a, b)

@@ -170,7 +170,7 @@ def load_localizer(directory: str | Path, device="cpu", **overrides):
     meta, state, tokenizer = read_checkpoint(directory, LOCALIZER_KIND)
     try:
         loc = build_model(**{**meta["config"], **overrides})
-    except TypeError as exc:
+    except (TypeError, ValueError) as exc:
         raise UserError(f"checkpoint config does not describe a localizer ({exc})", Path(directory) / CONFIG) from None
     state = _with_references(loc, meta, state, Path(directory) / CONFIG)
     load_state_strict(loc, state, Path(directory) / WEIGHTS)

@@ -88,6 +88,7 @@ class Localizer(nn.Module):
         self.attn_mv = CrossBlock(d, heads, ffn)
         self.mv_gate = None  # stage 1 may add it: enable_mv_gate
         self.track_head = None  # a later stage may add it: enable_track_head
+        self.answer_overlap: float | None = None  # None: the latest decode answers; see set_answer_overlap
         self.attn_sat = CrossBlock(d, heads, ffn)
         self.heat_q, self.heat_s = nn.Linear(d, d), nn.Linear(d, d)
         self.query_embed = nn.Parameter(torch.randn(num_queries, d) * 0.1)
@@ -121,6 +122,19 @@ class Localizer(nn.Module):
             if hasattr(self, "config"):
                 self.config = {**self.config, "track_head": self.track_head.settings()}
         return self.track_head
+
+    def set_answer_overlap(self, overlap: float | None) -> None:
+        """How an episode's answer after several views is formed (ours; the episode engine reads
+        it): None = the latest decode (the paper's); a number in (0, 1] = the mean of the latest
+        decode and every earlier decode of the episode that overlaps it by IoU >= ``overlap``
+        (:func:`activegeo.geometry.boxes.same_object_mean`).  Kept in the config, so the
+        checkpoint's every user answers alike; it changes no weight."""
+        if overlap is not None and not 0.0 < overlap <= 1.0:
+            raise ValueError(f"the answer's overlap must lie in (0, 1], not {overlap}")
+        self.answer_overlap = None if overlap is None else float(overlap)
+        if hasattr(self, "config"):
+            config = {k: v for k, v in self.config.items() if k != "answer_overlap"}
+            self.config = config if overlap is None else {**config, "answer_overlap": self.answer_overlap}
 
     def gate_opening(self, i: int) -> torch.Tensor:
         """How far the gate lets a later view move the query (i = 0) or the target slot (1): 0..1."""
@@ -411,10 +425,12 @@ def build_localizer(**numbers) -> Localizer:
 
     ``mv_gate=True`` (not a default: stage 1 adds the gate, :meth:`Localizer.enable_mv_gate`)
     rebuilds a gated model; the configs of ungated ones do not mention it.  ``track_head``
-    (``{"band_scale", "hidden"}``, :meth:`Localizer.enable_track_head`) likewise."""
+    (``{"band_scale", "hidden"}``, :meth:`Localizer.enable_track_head`) and ``answer_overlap``
+    (:meth:`Localizer.set_answer_overlap`) likewise."""
     numbers = dict(numbers)
     mv_gate = bool(numbers.pop("mv_gate", False))
     track_head = numbers.pop("track_head", None)
+    answer_overlap = numbers.pop("answer_overlap", None)
     unknown = set(numbers) - set(DEFAULTS)
     if unknown:
         raise TypeError(f"unknown localizer settings: {sorted(unknown)}")
@@ -439,4 +455,6 @@ def build_localizer(**numbers) -> Localizer:
         loc.enable_mv_gate()
     if track_head is not None:
         loc.enable_track_head(**track_head)
+    if answer_overlap is not None:
+        loc.set_answer_overlap(answer_overlap)
     return loc

@@ -16,7 +16,11 @@ truth and the ``lookahead`` of candidate views live in :class:`Privileged`, hand
 policies that declare ``privileged = True`` (the oracle, a reference, never a method).
 
 Boxes in records and contexts are xyxy **satellite pixels**; IoU and the centre distance rho
-(normalized by the satellite diagonal) come from :mod:`activegeo.geometry.boxes`.
+(normalized by the satellite diagonal) come from :mod:`activegeo.geometry.boxes`.  The box
+after an observation is the episode's answer had it stopped there: the latest decode, or, for a
+localizer with an ``answer_overlap`` (ours, ``Localizer.set_answer_overlap``), the mean of the
+episode's decodes on the same object as the latest; the oracle's look-ahead, the records' IoUs
+(the rewards) and what a policy sees all use that answer.
 """
 
 from __future__ import annotations
@@ -82,6 +86,7 @@ class EpisodeBatch:
             raise ValueError("view tracks join the satellite prior: they need a sat_log_prior")
         self.loc, self.cache = localizer, cache
         self.tracks = view_tracks
+        self.overlap = getattr(localizer, "answer_overlap", None)
         self.precision = precision
         self.episodes = list(episodes)
         self.sat_px = sat_px
@@ -113,6 +118,8 @@ class EpisodeBatch:
             self.Q = localizer.init_query(prompt_tokens.to(dev), self.pad, self._view_tokens(rows, init)).float()
             self.state = torch.empty(0)
             self.boxes = torch.zeros(B, 4, dtype=torch.float64, device=dev)
+            # (B, max_obs, 4) every row's decodes so far, for the same-object mean
+            self.decodes = torch.zeros(B, max_obs, 4, dtype=torch.float64, device=dev)
             self.scores = torch.zeros(B, device=dev)
             self._decode(rows, init, first=True)
 
@@ -218,11 +225,22 @@ class EpisodeBatch:
         xyxy = bx.denormalize(bx.cxcywh_to_xyxy(box.double()), self.sat_px, self.sat_px)
         return xyxy, score
 
+    def _answer(self, rows: torch.Tensor, decoded: torch.Tensor) -> torch.Tensor:
+        """The answer (R, 4) xyxy pixels of ``rows`` (R,) whose next decode is ``decoded``
+        (R, 4): that decode, or with an ``answer_overlap`` its mean with the rows' earlier
+        decodes on the same object."""
+        if self.overlap is None:
+            return decoded
+        earlier = torch.arange(self.max_obs, device=rows.device) < self.n_obs[rows, None]
+        return bx.same_object_mean(self.decodes[rows], decoded, self.overlap, earlier)
+
     def _decode(self, rows: torch.Tensor, view_ids: torch.Tensor, first: bool = False) -> None:
         with self._amp():
             out = to_fp32(self.loc.decode(self.Q[rows], self.pad[rows], self.sat, sat_index=self.scene_idx[rows],
                                           **self._prior(rows)))
-        xyxy, score = self._boxes_px(out)
+        decoded, score = self._boxes_px(out)
+        xyxy = self._answer(rows, decoded)
+        self.decodes[rows, self.n_obs[rows]] = decoded
         state = self.loc.state_embedding(self.Q[rows], self.pad[rows], out).detach()
         if first:
             self.state = torch.zeros(len(self.episodes), state.shape[1], dtype=state.dtype, device=state.device)
@@ -235,12 +253,15 @@ class EpisodeBatch:
             u = bx.iou(xyxy, self.gt[rows])
             rho = bx.centre_distance(xyxy, self.gt[rows]) / self.diag
         boxes, scores, views = xyxy.tolist(), score.tolist(), view_ids.tolist()
+        own = None if self.overlap is None else decoded.tolist()
         if self.has_gt:
             ious, rhos = u.tolist(), rho.tolist()
         for j, r in enumerate(rows.tolist()):  # python lists: one conversion, not one per number
             rec = self.records[r]
             rec.views.append(int(views[j]))
             rec.boxes.append(boxes[j])
+            if own is not None:
+                rec.decodes.append(own[j])
             rec.scores.append(float(scores[j]))
             if self.has_gt:
                 rec.ious.append(ious[j])
@@ -261,8 +282,8 @@ class EpisodeBatch:
                     with self._amp():
                         q, prior = self._read_view(r, v)
                         out = to_fp32(self.loc.decode(q, self.pad[r], self.sat[s : s + 1], **prior))
-                    xyxy, _ = self._boxes_px(out)
-                    result[p[:, 0], p[:, 1]] = bx.iou(xyxy, self.gt[r])
+                    decoded, _ = self._boxes_px(out)
+                    result[p[:, 0], p[:, 1]] = bx.iou(self._answer(r, decoded), self.gt[r])
         return result
 
     # --- the step API ----------------------------------------------------------------------

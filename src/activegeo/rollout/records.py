@@ -108,7 +108,11 @@ class EpisodeRecord:
     """Prompt parts the episode used, e.g. ``"P+B"`` (set by the caller that built the prompt)."""
     views: list[int] = field(default_factory=list)
     boxes: list[list[float]] = field(default_factory=list)
-    """Prediction after every observation, xyxy satellite pixels."""
+    """The answer after every observation, xyxy satellite pixels (the latest decode, or with a
+    localizer's ``answer_overlap`` the same-object mean of the decodes)."""
+    decodes: list[list[float]] = field(default_factory=list)
+    """The localizer's own decode after every observation, kept only when it differs in kind
+    from ``boxes`` (a localizer with an ``answer_overlap``); empty otherwise."""
     scores: list[float] = field(default_factory=list)
     ious: list[float] = field(default_factory=list)
     """IoU after every observation (empty when the ground truth is unknown)."""
@@ -132,9 +136,10 @@ class EpisodeRecord:
 
     def to_json(self) -> dict:
         """A JSON-able per-episode row (no tensors): the fields above (boxes xyxy satellite
-        pixels) but ``decisions``, plus ``final_box``, ``num_views``, ``actions`` and, with
-        ground truth, ``final_iou``."""
-        row = {k: v for k, v in dataclasses.asdict(self).items() if k != "decisions"}
+        pixels) but ``decisions`` (and ``decodes`` when empty), plus ``final_box``,
+        ``num_views``, ``actions`` and, with ground truth, ``final_iou``."""
+        row = {k: v for k, v in dataclasses.asdict(self).items()
+               if k != "decisions" and not (k == "decodes" and not v)}
         row["final_box"] = self.final_box
         row["num_views"] = self.num_views
         row["actions"] = [d.action for d in self.decisions]

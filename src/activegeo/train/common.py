@@ -187,17 +187,26 @@ class StaleRun(UserError):
     """A run folder made with other settings than the ones asked for."""
 
 
+def served_identity(meta: dict) -> str:
+    """A checkpoint's identity from its ``config.json`` contents: the weights' sha256, plus the
+    localizer's answer rule when it has one (runs without one keep the identity they had)."""
+    overlap = meta.get("config", {}).get("answer_overlap")
+    sha = str(meta["weights_sha256"])
+    return sha if overlap is None else f"{sha}+answer_overlap={overlap}"
+
+
 def input_identity(path: str | Path) -> str:
     """What a run reads at ``path``, by content: the sha256 of the weights a run serves (its
-    ``best`` policy, else its newest checkpoint), of an oracle run's trajectories, or the
-    fingerprint of a dataset."""
+    ``best`` policy, else its newest checkpoint; with a localizer's answer rule, which changes
+    every episode's answer but no weight, ``+answer_overlap=X`` after it), of an oracle run's
+    trajectories, or the fingerprint of a dataset."""
     path = Path(path)
     if not path.exists():
         raise UserError("does not exist", path)
     if (path / BEST_DIR / CONFIG).is_file():
-        return str(read_json(path / BEST_DIR / CONFIG)["weights_sha256"])
+        return served_identity(read_json(path / BEST_DIR / CONFIG))
     if (path / LATEST_FILE).is_file():
-        return str(read_json(model_dir(path) / CONFIG)["weights_sha256"])
+        return served_identity(read_json(model_dir(path) / CONFIG))
     if (path / TRAJECTORIES).is_file():
         return sha256_file(path / TRAJECTORIES)
     return dataset_fingerprint(path)

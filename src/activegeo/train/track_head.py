@@ -10,7 +10,8 @@ the cell holding the target's point.  The head trains by cross-entropy on the pa
 but a held-out ``holdout`` share, and the weights with the best held-out top-1 (checked every
 ``check_every`` steps, step 0 = the plain match) are kept.  The run's checkpoint is the
 whole localizer with its head, so every stage after it loads it as a localizer run, and the
-view tracks read later views through the head (``eval.run.prompt_priors``).
+view tracks read later views through the head (``eval.run.prompt_priors``).  The run also
+carries the localizer's answer rule (``answer_overlap``), which every engine user follows.
 
 The run takes a minute or two on the demo; an interrupted one starts again (no checkpoint
 mid-run).  ``metrics.json``: the pairs and the held-out top-1 of the match and of the head.
@@ -52,6 +53,8 @@ from activegeo.utils.io import atomic_write_json
 from activegeo.utils.precision import autocast, resolve_precision
 
 METRICS_FILE = "metrics.json"
+# the best of 0.3 / 0.5 / 0.7 for fixed 2 and 4 views on every demo seed's val (README, "The answer")
+ANSWER_OVERLAP = 0.3
 
 
 @dataclass
@@ -84,6 +87,9 @@ class TrackHeadConfig:
     """Share of the pairs held out to choose the kept step."""
     check_every: int = 100
     """Steps between held-out checks."""
+    answer_overlap: float = ANSWER_OVERLAP
+    """The run's answer after several views (``Localizer.set_answer_overlap``, ours): the mean of the
+    episode's decodes that overlap the latest by IoU >= this; 0 = the latest decode (the paper's)."""
     seed: int = 0
     """Seed of the episode subset, the head's initial weights, the split and the batches."""
     precision: str = "auto"
@@ -207,6 +213,8 @@ def train_track_head(cfg: TrackHeadConfig, progress: bool = True) -> Path:
     t0 = time.time()
     if cfg.prompt != "random":
         parse_prompt_spec(cfg.prompt)  # a bad spec fails here, before any work
+    if not 0.0 <= cfg.answer_overlap <= 1.0:
+        raise UserError(f"--answer-overlap must lie in [0, 1] (0 = the latest decode), not {cfg.answer_overlap}")
     precision = resolve_precision(cfg.precision, "cpu")
     loc, tok, _ = load_trained_localizer(cfg.localizer)
     if loc.track_head is not None:
@@ -230,6 +238,7 @@ def train_track_head(cfg: TrackHeadConfig, progress: bool = True) -> Path:
     fitted = fit_head(head, rows, cfg.steps, cfg.batch_size, cfg.lr, cfg.weight_decay, cfg.holdout,
                       cfg.check_every, cfg.seed, progress)
     loc.eval()
+    loc.set_answer_overlap(cfg.answer_overlap or None)
     run.mkdir(parents=True, exist_ok=True)
     save_run(run, cfg, key, precision_resolved=precision)
     save_localizer(checkpoint_dir(run, cfg.steps), loc, tok, extra={"step": cfg.steps, **fitted})

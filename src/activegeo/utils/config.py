@@ -27,7 +27,8 @@ NOT_KEYED = {"resume"}
 KEYED_WHEN_SET = {"mv_gate": False, "pose_prior": False, "epipolar": False, "ambiguous_share": 0.0,
                   "view_tracks": 0.0, "view_target": "oracle", "view_tau": 0.01, "gain_over": "best",
                   "view_frame": "absolute", "stop_target": "oracle", "stop_cost": None,
-                  "advantage_scale": "group", "keep_sft": False}
+                  "advantage_scale": "group", "keep_sft": False,
+                  "answer_overlap": 0.0}
 
 
 def without_unset(settings: dict) -> dict:
