@@ -150,3 +150,17 @@ def test_a_bad_prompt_is_refused_before_any_work(head_run, tmp_path):
     with pytest.raises(UserError, match="prompt"):
         train_track_head(dataclasses.replace(cfg, prompt="P+X", out=str(tmp_path / "bad")), progress=False)
     assert not (tmp_path / "bad").exists()
+
+
+def test_the_command_sets_the_answer_rule_and_says_it(head_run, tmp_path, capsys):
+    from activegeo.cli.main import main
+
+    cfg, _ = head_run
+    out = tmp_path / "cli"
+    assert main(["train", "track-head", "--preset", "tiny", "--localizer", cfg.localizer, "--data", cfg.data,
+                 "--out", str(out), "--answer-overlap", "0.5", "--no-progress"]) == 0
+    assert "the mean of the decodes on the same object (IoU >= 0.5)" in capsys.readouterr().out
+    assert load_trained_localizer(out)[0].answer_overlap == 0.5
+    assert main(["train", "track-head", "--preset", "tiny", "--localizer", cfg.localizer, "--data", cfg.data,
+                 "--out", str(tmp_path / "bad"), "--answer-overlap", "1.5", "--no-progress"]) == 2
+    assert not (tmp_path / "bad" / "latest.json").exists()
