@@ -118,8 +118,9 @@ class EpisodeBatch:
             self.Q = localizer.init_query(prompt_tokens.to(dev), self.pad, self._view_tokens(rows, init)).float()
             self.state = torch.empty(0)
             self.boxes = torch.zeros(B, 4, dtype=torch.float64, device=dev)
-            # (B, max_obs, 4) every row's decodes so far, for the same-object mean
-            self.decodes = torch.zeros(B, max_obs, 4, dtype=torch.float64, device=dev)
+            # (B, max_obs, 4) every row's decodes so far, kept only for the same-object mean
+            self.decodes = (None if self.overlap is None
+                            else torch.zeros(B, max_obs, 4, dtype=torch.float64, device=dev))
             self.scores = torch.zeros(B, device=dev)
             self._decode(rows, init, first=True)
 
@@ -240,7 +241,8 @@ class EpisodeBatch:
                                           **self._prior(rows)))
         decoded, score = self._boxes_px(out)
         xyxy = self._answer(rows, decoded)
-        self.decodes[rows, self.n_obs[rows]] = decoded
+        if self.overlap is not None:
+            self.decodes[rows, self.n_obs[rows]] = decoded
         state = self.loc.state_embedding(self.Q[rows], self.pad[rows], out).detach()
         if first:
             self.state = torch.zeros(len(self.episodes), state.shape[1], dtype=state.dtype, device=state.device)
