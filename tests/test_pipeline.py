@@ -72,6 +72,22 @@ def test_the_demo_trains_stage_1_and_the_policies_and_evaluates_with_the_pose_pr
                    (demo_dir / "eval" / "test-PBL-passive" / "episodes.jsonl").read_text().splitlines())
 
 
+def test_the_demo_sft_learns_on_the_oracles_states_and_on_those_its_first_round_visits(demo_dir):
+    def cfg(run):
+        return json.loads((demo_dir / "runs" / run / "train_config.json").read_text())
+
+    runs = demo_dir / "runs"
+    assert cfg("sft-oracle")["oracle"] == cfg("sft")["oracle"] == str(runs / "oracle")
+    assert cfg("sft-oracle")["visited"] is None and cfg("oracle")["policy"] is None
+    visited = cfg("sft-visited")
+    assert visited["policy"] == str(runs / "sft-oracle") and cfg("sft")["visited"] == str(runs / "sft-visited")
+    # the labelled run takes the oracle's episodes, with the first round's policy at the controls
+    assert {k: v for k, v in visited.items() if k not in ("out", "policy")} == \
+        {k: v for k, v in cfg("oracle").items() if k not in ("out", "policy")}
+    assert json.loads((runs / "sft-visited" / "metrics.json").read_text())["policy"] == str(runs / "sft-oracle")
+    assert cfg("grpo-lam0.01")["sft"] == str(runs / "sft")
+
+
 def test_demo_rerun_skips_every_stage(demo_dir, capsys):
     assert main(["demo", "--preset", "tiny", "--out", str(demo_dir), "--no-progress"]) == 0
     out = capsys.readouterr().out

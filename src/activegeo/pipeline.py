@@ -3,7 +3,7 @@
 A run folder of the demo (and of ``reproduce``) looks like::
 
     OUT/data/                       the dataset (SPEC §3 layout)
-    OUT/runs/<name>/                training runs: encoder, base, multiview, track-head, oracle, sft, grpo-lam0.01, ...
+    OUT/runs/<name>/                training runs: encoder, base, multiview, track-head, oracle, sft-oracle, sft-visited, sft, grpo-lam0.01, ...
     OUT/eval/<name>/                metrics.json + episodes.jsonl + eval_config.json
     OUT/report/index.html           the report (``activegeo report OUT``)
 
@@ -285,6 +285,19 @@ class Workspace:
                                   **self._policy_stage(overrides))
         return self._train(f"sft {name}", cfg, train_sft)
 
+    def sft_on_visited(self, name: str, localizer: str, **overrides) -> Path:
+        """SFT with one DAgger round (ours) where the preset's heads learn the gains (tiny, demo):
+        ``<name>-oracle`` on the oracle's trajectories, the oracle's gains on the states it visits
+        on the oracle's episodes (``<name>-visited``), then ``<name>`` on both.  Other presets
+        (the paper's oracle labels): ``<name>`` on the oracle's trajectories."""
+        from activegeo.train.sft import preset
+
+        if preset(self.preset).stop_target != "gain":
+            return self.sft(name, "oracle", localizer, **overrides)
+        first = self.sft(f"{name}-oracle", "oracle", localizer, **overrides)
+        visited = self.oracle(f"{name}-visited", localizer, policy=str(first))
+        return self.sft(name, "oracle", localizer, visited=str(visited), **overrides)
+
     def grpo(self, name: str, sft: str, localizer: str, **overrides) -> Path:
         from activegeo.train.grpo import preset, train_grpo
 
@@ -406,7 +419,7 @@ def train_demo_stages(ws: Workspace) -> None:
     ws.localizer("base", "single")
     active = ws.agent_localizer_run()
     ws.oracle("oracle", active)
-    ws.sft("sft", "oracle", active)
+    ws.sft_on_visited("sft", active)
     ws.grpo(f"grpo-lam{DEMO_LAMBDA}", "sft", active, lam=DEMO_LAMBDA)
 
 

@@ -79,7 +79,7 @@ class Tables:
         ws.localizer("base", "single")
         active = ws.agent_localizer_run()
         ws.oracle("oracle", active)
-        ws.sft("sft", "oracle", active)
+        ws.sft_on_visited("sft", active)
         name = f"grpo-lam{grpo_lam}"
         ws.grpo(name, "sft", active, lam=grpo_lam)
         return name
@@ -271,7 +271,7 @@ class Tables:
     def history(self):
         self.core()
         ws = self.ws
-        ws.sft("sft-nohist", "oracle", ws.agent_localizer, use_history=False)
+        ws.sft_on_visited("sft-nohist", ws.agent_localizer, use_history=False)
         ws.grpo("grpo-nohist", "sft-nohist", ws.agent_localizer, lam=DEMO_LAMBDA)
         rows = [ws.evaluate(f"test-PBL-grpo-lam{DEMO_LAMBDA}", ws.agent_localizer, f"grpo-lam{DEMO_LAMBDA}", "test", "P+B+L",
                             label="with history"),

@@ -8,7 +8,13 @@ from activegeo.eval.metrics import summarize
 from activegeo.geometry import boxes as bx
 from activegeo.policy import ActionPolicy, PolicyConfig
 from activegeo.rollout.engine import EpisodeSpec, run_episodes
-from activegeo.rollout.policies import FixedKPolicy, LearnedPolicy, OraclePolicy, RandomPolicy
+from activegeo.rollout.policies import (
+    FixedKPolicy,
+    LearnedPolicy,
+    OracleLabelledPolicy,
+    OraclePolicy,
+    RandomPolicy,
+)
 
 from .fakes import FakeCache, FakeLocalizer, FakePrompt, FakeSceneFeatures, box_tokens, random_world
 
@@ -138,6 +144,26 @@ def test_oracle_stops_when_no_gain_beats_the_threshold():
     assert rec.views == [1] and rec.decisions[0].action == 0
     loose = run_episodes(loc, cache, eps, prompt, OraclePolicy(min_gain=0.005), SAT)[0]
     assert loose.views[:2] == [1, 2]
+
+
+def test_the_labelled_policy_flies_its_actor_and_scores_every_unseen_view_whatever_the_iou():
+    gt = (0.5, 0.5, 0.2, 0.2)
+    off = [(0.5 + 0.05 * (v % 3 + 1), 0.5, 0.2, 0.2) for v in range(8)]
+    off[4] = gt  # view 5: exactly the target
+    loc, cache, eps, prompt = _scripted_world(off, gt)
+    rec = run_episodes(loc, cache, eps, prompt, OracleLabelledPolicy(AlwaysFirst()), SAT)[0]
+    assert rec.views == [1, 2, 3, 4, 5, 6, 7] and rec.stop_reason == "limit"  # the actor's views
+    assert [d.action for d in rec.decisions] == [2, 3, 4, 5, 6, 7]
+    for j, d in enumerate(rec.decisions):
+        unseen = d.available & ~d.observed
+        assert torch.equal(~torch.isnan(d.view_gain), unseen)
+        # the gain of the view taken is what the answer's IoU then did
+        assert float(d.view_gain[d.action - 1]) == pytest.approx(rec.ious[j + 1] - rec.ious[j], abs=1e-5)
+    # at IoU 1.0 (above the oracle's stop IoU, where the oracle scores nothing) every view still
+    # gets its gain: each loses
+    after_target = rec.decisions[4]
+    assert rec.ious[4] == pytest.approx(1.0)
+    assert (after_target.view_gain[after_target.available & ~after_target.observed] < 0).all()
 
 
 def test_privileged_context_only_for_privileged_policies():

@@ -1,7 +1,9 @@
 """Oracle trajectories on the tiny preset: what is stored agrees with the engine and the
 oracle rule, the summary with the stored IoUs, and reruns resume or do nothing."""
 
+import dataclasses
 import json
+import shutil
 
 import pytest
 import torch
@@ -10,8 +12,10 @@ import activegeo.train.oracle as oracle_mod
 from activegeo.data.dataset import GeoDataset
 from activegeo.models.checkpoint import load_trained_localizer
 from activegeo.models.feature_cache import FeatureCache
+from activegeo.policy.checkpoint import load_trained_policy
+from activegeo.policy.policy import ActionPolicy
 from activegeo.rollout.engine import run_episodes
-from activegeo.rollout.policies import OraclePolicy
+from activegeo.rollout.policies import LearnedPolicy, OraclePolicy
 from activegeo.train.oracle import (
     OracleConfig,
     episode_prompt_specs,
@@ -129,3 +133,50 @@ def test_episode_prompts_are_fixed_non_empty_and_bounded_by_whole_scenes(tiny_da
     scenes = {e.scene for e in picked}
     full = [e.scene for e in ds.episodes if e.scene in scenes]
     assert len(full) - len(picked) < max(full.count(s) for s in scenes)  # only the last scene is cut
+
+
+@pytest.fixture(scope="module")
+def flying_policy_run(sft_run, tmp_path_factory):
+    """The tiny SFT run with its stop head forced off: it flies to the observation limit."""
+    run = tmp_path_factory.mktemp("flying") / "sft"
+    shutil.copytree(sft_run, run)
+    policy, _ = load_trained_policy(run)
+    with torch.no_grad():
+        policy.stop_head.bias.fill_(-1e3)
+    policy.save(run / "best")
+    return run
+
+
+def test_a_policys_visited_states_carry_the_gain_of_every_unseen_view(
+        flying_policy_run, tiny_dataset, tiny_localizer, tmp_path):
+    out = tmp_path / "visited"
+    summary = run_oracle(_cfg(tiny_dataset, tiny_localizer, out, policy=str(flying_policy_run), max_episodes=12),
+                         progress=False)
+    traj = load_trajectories(out)
+    t = traj.tensors
+    assert summary["avg_views"] == 7.0 and summary["stop_share"] == 0.0  # the policy's steps, not the oracle's
+    assert json.loads((out / "metrics.json").read_text())["policy"] == str(flying_policy_run)
+    # the episodes are the policy's greedy ones through the engine
+    loc, tok, _ = load_trained_localizer(tiny_localizer)
+    ds = GeoDataset(tiny_dataset, "train")
+    eset = episode_set(ds, tok, select_episodes(ds, 12, 0), "random", 0)
+    policy, _ = load_trained_policy(flying_policy_run)
+    records = run_episodes(loc, FeatureCache(loc, ds, "cpu"), eset.specs, eset.prompt, LearnedPolicy(policy),
+                           eset.sat_px)
+    assert [r.views for r in records] == [t["views"][i, :r.num_views].tolist() for i, r in enumerate(records)]
+    # every unseen available view is scored at every decision
+    assert torch.equal(~torch.isnan(t["view_gain"]), t["available"] & ~t["observed"])
+    # the gain of the view taken is what the episode's IoU then did
+    ep, step, act = t["decision_episode"], t["step"], t["action"]
+    taken = t["view_gain"][torch.arange(len(act)), act - 1].double()
+    moved = t["ious"][ep, step] - t["ious"][ep, step - 1]
+    assert torch.allclose(taken, moved, atol=1e-4)
+
+
+def test_a_policy_of_another_model_is_refused(sft_run, tiny_dataset, tiny_localizer, tmp_path):
+    run = tmp_path / "other"
+    shutil.copytree(sft_run, run)
+    policy, _ = load_trained_policy(run)
+    ActionPolicy(dataclasses.replace(policy.cfg, state_dim=policy.cfg.state_dim + 1)).save(run / "best")
+    with pytest.raises(UserError, match="state features"):
+        run_oracle(_cfg(tiny_dataset, tiny_localizer, tmp_path / "v", policy=str(run)), progress=False)

@@ -19,10 +19,12 @@ from activegeo.models.checkpoint import latest_checkpoint, load_trained_localize
 from activegeo.models.feature_cache import FeatureCache
 from activegeo.policy.checkpoint import load_trained_policy
 from activegeo.train.common import DistContext
-from activegeo.train.oracle import select_episodes
+from activegeo.train.oracle import Trajectories, load_trajectories, run_oracle, select_episodes
+from activegeo.train.oracle import preset as oracle_preset
 from activegeo.train.sft import (
     best_entry,
     closed_loop,
+    join_trajectories,
     preset,
     stop_balance_weight,
     train_sft,
@@ -183,3 +185,30 @@ def test_the_gain_view_target_refuses_trajectories_without_gains(oracle_run, tin
     save_file(tensors, str(old / "trajectories.safetensors"))
     with pytest.raises(UserError, match="hold no view gains"):
         train_sft(_cfg(tiny_dataset, tiny_localizer, old, tmp_path / "sft", view_target="gain"), progress=False)
+
+
+def test_visited_states_join_the_oracles_decisions(sft_run, oracle_run, tiny_dataset, tiny_localizer, tmp_path):
+    visited = tmp_path / "visited"
+    run_oracle(dataclasses.replace(oracle_preset("tiny"), localizer=str(tiny_localizer), data=str(tiny_dataset),
+                                   out=str(visited), policy=str(sft_run), max_episodes=16), progress=False)
+    a, b = load_trajectories(oracle_run), load_trajectories(visited)
+    joined = join_trajectories(a, b, visited).tensors
+    E = len(a.tensors["episode_id"])
+    assert joined["state"].shape[0] == a.num_decisions + b.num_decisions
+    assert torch.allclose(joined["view_gain"][a.num_decisions:], b.tensors["view_gain"], rtol=0, atol=0,
+                          equal_nan=True)
+    # each joined decision still points at its own episode (its initial view frames the policy)
+    rows = joined["decision_episode"][a.num_decisions:]
+    assert torch.equal(rows - E, b.tensors["decision_episode"])
+    assert torch.equal(joined["views"][rows, 0], b.tensors["views"][b.tensors["decision_episode"], 0])
+    run = train_sft(_cfg(tiny_dataset, tiny_localizer, oracle_run, tmp_path / "sft", epochs=1, visited=str(visited)),
+                    progress=False)
+    plain = train_sft(_cfg(tiny_dataset, tiny_localizer, oracle_run, tmp_path / "plain", epochs=1), progress=False)
+    assert common.run_key(_cfg(tiny_dataset, tiny_localizer, oracle_run, run, visited=str(visited)))["key"] != \
+        common.run_key(_cfg(tiny_dataset, tiny_localizer, oracle_run, plain))["key"]
+    assert (run / "best" / "model.safetensors").is_file()
+    with pytest.raises(UserError, match="needs --stop-target gain"):
+        train_sft(_cfg(tiny_dataset, tiny_localizer, oracle_run, tmp_path / "bad", stop_target="oracle",
+                       visited=str(visited)), progress=False)
+    with pytest.raises(UserError, match="cannot be joined"):
+        join_trajectories(a, Trajectories({k: v for k, v in b.tensors.items() if k != "view_gain"}, b.meta), visited)

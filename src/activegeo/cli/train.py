@@ -94,7 +94,8 @@ def _add_trainer(sub, name: str, module: str, config: str, train: str, report: C
 
 
 def _report_oracle(cfg, s: dict) -> None:
-    print(f"oracle: {s['episodes']} episodes, {s['decisions']} decisions; improved share "
+    who = f"{cfg.policy} labelled by the oracle" if cfg.policy else "oracle"
+    print(f"{who}: {s['episodes']} episodes, {s['decisions']} decisions; improved share "
           f"{s['improved_share']:.4f}; avg views {s['avg_views']:.3f}; mIoU {s['initial_miou']:.4f} -> "
           f"{s['final_miou']:.4f}; trajectories in {cfg.out}")
 

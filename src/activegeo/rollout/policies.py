@@ -192,15 +192,39 @@ class OraclePolicy:
         self.stop_iou, self.min_gain = stop_iou, min_gain
 
     def decide(self, ctx: StepContext) -> Decision:
-        p = ctx.privileged
-        u = p.ious
-        M = ctx.observed.shape[1]
         # candidates only for rows that did not already stop on the IoU threshold
-        valid = ctx.available & ~ctx.observed & (u <= self.stop_iou)[:, None]
-        cand = torch.arange(1, M + 1, device=u.device).expand(len(u), M)
-        scored = p.lookahead(cand, valid) - u[:, None]
+        valid = ctx.available & ~ctx.observed & (ctx.privileged.ious <= self.stop_iou)[:, None]
+        scored = lookahead_gains(ctx, valid)
         best_gain, best = torch.nan_to_num(scored, nan=float("-inf")).max(1)
         return Decision(torch.where(best_gain > self.min_gain, best + 1, torch.zeros_like(best)), view_gain=scored)
+
+
+def lookahead_gains(ctx: StepContext, valid: torch.Tensor) -> torch.Tensor:
+    """(R, M) float: every viewpoint's look-ahead IoU minus the current IoU where ``valid``
+    (R, M) bool, NaN elsewhere (needs ``ctx.privileged``: ground truth)."""
+    p = ctx.privileged
+    M = ctx.observed.shape[1]
+    cand = torch.arange(1, M + 1, device=p.ious.device).expand(len(p.ious), M)
+    return p.lookahead(cand, valid) - p.ious[:, None]
+
+
+class OracleLabelledPolicy:
+    """Acts with ``actor`` and labels every decision with what each unseen available view
+    would gain (:func:`lookahead_gains`, ground truth; ours): DAgger's data, the states a
+    learned policy visits with the oracle's scores of every next view, which SFT's
+    ``--visited`` learns from.  Every unseen view is scored whatever the current IoU: the
+    labels say what a view would bring in the policy's state, not what the oracle would do."""
+
+    privileged = True
+
+    def __init__(self, actor):
+        self.actor = actor
+
+    def decide(self, ctx: StepContext) -> Decision:
+        gains = lookahead_gains(ctx, ctx.available & ~ctx.observed)
+        actions = self.actor.decide(ctx)
+        actions = actions.actions if isinstance(actions, Decision) else actions
+        return Decision(actions, view_gain=gains)
 
 
 def initial_views(ctx: StepContext) -> torch.Tensor:

@@ -4,6 +4,9 @@ The frozen localizer runs every selected episode through the episode engine with
 :class:`~activegeo.rollout.policies.OraclePolicy` (batched lookahead over the cached
 features of every unseen view).  Each episode keeps one prompt, a random non-empty subset
 of {P, B, L} drawn from ``(seed, episode id)`` as in localizer stage 1, or one fixed spec.
+With ``--policy RUN`` (ours, DAgger) a trained policy flies the same episodes greedily and
+the oracle only labels its states: every decision carries each unseen view's look-ahead gain
+(:class:`~activegeo.rollout.policies.OracleLabelledPolicy`), and ``action`` is the policy's.
 
 Output folder::
 
@@ -46,6 +49,7 @@ from activegeo.geometry.pose_prior import ViewTracks
 from activegeo.models.checkpoint import load_trained_localizer, model_dir
 from activegeo.models.feature_cache import FeatureCache
 from activegeo.models.prompt_encoder import PromptBatch, make_prompt_batch, parse_prompt_spec
+from activegeo.policy.checkpoint import load_trained_policy
 from activegeo.rollout.engine import (
     MAX_OBSERVATIONS,
     EpisodeRecord,
@@ -53,7 +57,7 @@ from activegeo.rollout.engine import (
     prior_rows,
     run_episodes,
 )
-from activegeo.rollout.policies import OraclePolicy
+from activegeo.rollout.policies import LearnedPolicy, OracleLabelledPolicy, OraclePolicy
 from activegeo.train.batches import random_subsets
 from activegeo.train.common import DistContext, check_run_key, init_distributed, run_key, save_run
 from activegeo.utils.config import input_path, output_path
@@ -101,6 +105,11 @@ class OracleConfig:
     """With the pose prior, also search each later view along the prompt's epipolar band
     (ours: the prompt's ray seen from that view, ``PosePrior.view_log_prior``)."""
     view_tracks: float = 0.0
+    policy: str | None = input_path(None)
+    """A trained policy run (SFT or GRPO) whose greedy actions drive the episodes instead of the
+    oracle's; every decision then carries each unseen view's look-ahead gain, whatever the IoU
+    (DAgger's labels of the states that policy visits, ours; SFT's ``--visited``).  None = the
+    oracle's own trajectories (SPEC §7)."""
 
 
 # the demo's episode bound keeps the policy stages within the demo's ~8 minutes for them
@@ -303,7 +312,7 @@ def run_oracle(cfg: OracleConfig, ctx: DistContext | None = None, progress: bool
                  precision_resolved=precision)
     ctx.barrier()
     cache = FeatureCache(loc, ds, ctx.device, precision=precision)
-    oracle = OraclePolicy(cfg.stop_iou, cfg.min_gain)
+    oracle = _driver(cfg, loc.state_dim, ds.num_views)
     n_chunks = -(-len(eset.specs) // cfg.chunk)
     chunk_dir = out / "chunks"
     mine = range(ctx.rank, n_chunks, ctx.world_size)
@@ -325,13 +334,24 @@ def run_oracle(cfg: OracleConfig, ctx: DistContext | None = None, progress: bool
     return read_json(out / META_FILE)["summary"]
 
 
+def _driver(cfg: OracleConfig, state_dim: int, num_views: int):
+    """The oracle (SPEC §7), or with ``cfg.policy`` that policy labelled by the oracle's look-ahead."""
+    if not cfg.policy:
+        return OraclePolicy(cfg.stop_iou, cfg.min_gain)
+    policy, _ = load_trained_policy(cfg.policy)
+    if (policy.cfg.state_dim, policy.cfg.num_views) != (state_dim, num_views):
+        raise UserError(f"the policy reads {policy.cfg.state_dim} state features over {policy.cfg.num_views} views; "
+                        f"this localizer and dataset give {state_dim} over {num_views}", Path(cfg.policy))
+    return OracleLabelledPolicy(LearnedPolicy(policy, greedy=True))
+
+
 def _finish(out: Path, cfg: OracleConfig, eset: EpisodeSet, n_chunks: int, resolved: dict,
             num_views: int) -> None:
     chunk_dir = out / "chunks"
     tensors = _merge([_load_tensors(chunk_dir / f"chunk-{c:05d}.safetensors") for c in range(n_chunks)])
     summary = summarize_trajectories(tensors)
     save_tensors(out / TRAJ_FILE, tensors)
-    metrics = {"split": cfg.split, "prompt": cfg.prompt, "policy": "oracle", **summary}
+    metrics = {"split": cfg.split, "prompt": cfg.prompt, "policy": cfg.policy or "oracle", **summary}
     atomic_write_json(out / METRICS_FILE, metrics)
     # the meta file last: its presence marks the run finished
     atomic_write_json(out / META_FILE, {

@@ -50,6 +50,7 @@ from activegeo.train.common import (
     warmup_cosine,
 )
 from activegeo.train.oracle import (
+    Trajectories,
     load_trajectories,
     localizer_identity,
     select_episodes,
@@ -125,6 +126,13 @@ class SFTConfig:
     """With the pose prior, also search each later view along the prompt's epipolar band
     (ours: the prompt's ray seen from that view, ``PosePrior.view_log_prior``)."""
     view_tracks: float = 0.0
+    visited: str | None = input_path(None)
+    """Trajectories of the states a policy visits, labelled by the oracle's look-ahead (``activegeo
+    train oracle --policy``, DAgger, ours): their decisions join the oracle's (needs
+    ``view_target=gain``; the stop target is the view head's own).  The oracle's states alone
+    teach the gains after the oracle's picks, which the ground truth chose; a policy that
+    cannot see it lands elsewhere, and there its gain head had no labels.  None = the oracle's
+    decisions only."""
     resume: bool = False
 
 
@@ -222,6 +230,19 @@ def _epoch_rows(n_total: int, seed: int, epoch: int, ctx: DistContext) -> torch.
     return perm[ctx.rank::ctx.world_size][:per_rank]
 
 
+def join_trajectories(first: Trajectories, second: Trajectories, where: Path) -> Trajectories:
+    """The decisions of both (episode rows of ``second`` after those of ``first``); ``first``'s
+    meta.  Both must carry view gains."""
+    a, b = first.tensors, second.tensors
+    if "view_gain" not in b or "view_gain" not in a:
+        raise UserError("trajectories without view gains cannot be joined", where)
+    if a["observed"].shape[1] != b["observed"].shape[1] or a["views"].shape[1] != b["views"].shape[1]:
+        raise UserError(f"these trajectories have {b['observed'].shape[1]} viewpoints and {b['views'].shape[1]} "
+                        f"observations at most, the oracle's {a['observed'].shape[1]} and {a['views'].shape[1]}", where)
+    shifted = {**b, "decision_episode": b["decision_episode"] + a["episode_id"].shape[0]}
+    return Trajectories({k: torch.cat([a[k], shifted[k]]) for k in a}, first.meta)
+
+
 VIEW_TARGETS = ("oracle", "gain")
 STOP_TARGETS = ("oracle", "gain")
 
@@ -252,6 +273,9 @@ def train_sft(cfg: SFTConfig, ctx: DistContext | None = None, progress: bool = T
         raise UserError("--stop-target gain needs --view-target gain (it stops on the view head's expected gain)")
     if cfg.stop_target == "gain" and cfg.stop_balance:
         raise UserError("--stop-balance weighs the oracle's Stop labels; --stop-target gain does not use them")
+    if cfg.visited and cfg.stop_target != "gain":
+        raise UserError("--visited needs --stop-target gain (and --view-target gain): its states carry the "
+                        "oracle's gains, not its decisions")
     ctx = ctx or init_distributed()
     run = Path(cfg.out)
     key = run_key(cfg)
@@ -259,9 +283,11 @@ def train_sft(cfg: SFTConfig, ctx: DistContext | None = None, progress: bool = T
     found = start_or_resume(run, cfg.resume)
     if is_finished(found):
         return run  # finished earlier: nothing to do
-    data = load_trajectories(cfg.oracle)
-    if data.meta.get("localizer_sha256") != localizer_identity(cfg.localizer):
-        raise UserError("the oracle trajectories were made with another localizer", Path(cfg.oracle))
+    sources = [(load_trajectories(folder), Path(folder)) for folder in (cfg.oracle, cfg.visited) if folder]
+    for trajectories, folder in sources:
+        if trajectories.meta.get("localizer_sha256") != localizer_identity(cfg.localizer):
+            raise UserError("the oracle trajectories were made with another localizer", folder)
+    data = sources[0][0] if not cfg.visited else join_trajectories(sources[0][0], *sources[1])
     loc, tok, _ = load_trained_localizer(cfg.localizer, device=ctx.device)
     t = {k: v.to(ctx.device) for k, v in data.tensors.items()}
     val = GeoDataset(cfg.data, "val")

@@ -28,7 +28,7 @@ KEYED_WHEN_SET = {"mv_gate": False, "pose_prior": False, "epipolar": False, "amb
                   "view_tracks": 0.0, "view_target": "oracle", "view_tau": 0.01, "gain_over": "best",
                   "view_frame": "absolute", "stop_target": "oracle", "stop_cost": None,
                   "advantage_scale": "group", "keep_sft": False,
-                  "answer_overlap": 0.0}
+                  "answer_overlap": 0.0, "policy": None, "visited": None}
 
 
 def without_unset(settings: dict) -> dict:
