@@ -129,10 +129,10 @@ class SFTConfig:
     visited: str | None = input_path(None)
     """Trajectories of the states a policy visits, labelled by the oracle's look-ahead (``activegeo
     train oracle --policy``, DAgger, ours): their decisions join the oracle's (needs
-    ``view_target=gain``; the stop target is the view head's own).  The oracle's states alone
-    teach the gains after the oracle's picks, which the ground truth chose; a policy that
-    cannot see it lands elsewhere, and there its gain head had no labels.  None = the oracle's
-    decisions only."""
+    ``stop_target=gain``: both heads learn from the gains, neither from the actions taken).
+    The oracle's states alone teach the gains after the oracle's picks, which the ground truth
+    chose; a policy that cannot see it lands elsewhere, and there its gain head had no labels.
+    None = the oracle's decisions only."""
     resume: bool = False
 
 
