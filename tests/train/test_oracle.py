@@ -180,3 +180,17 @@ def test_a_policy_of_another_model_is_refused(sft_run, tiny_dataset, tiny_locali
     ActionPolicy(dataclasses.replace(policy.cfg, state_dim=policy.cfg.state_dim + 1)).save(run / "best")
     with pytest.raises(UserError, match="state features"):
         run_oracle(_cfg(tiny_dataset, tiny_localizer, tmp_path / "v", policy=str(run)), progress=False)
+
+
+def test_the_command_labels_a_policys_flights_and_refuses_a_missing_policy(
+        flying_policy_run, tiny_dataset, tiny_localizer, tmp_path, capsys):
+    from activegeo.cli.main import main
+
+    base = ["train", "oracle", "--preset", "tiny", "--localizer", str(tiny_localizer), "--data", str(tiny_dataset),
+            "--max-episodes", "8", "--no-progress"]
+    out = tmp_path / "cli"
+    assert main(base + ["--out", str(out), "--policy", str(flying_policy_run)]) == 0
+    assert f"{flying_policy_run} labelled by the oracle: 8 episodes" in capsys.readouterr().out
+    assert json.loads((out / "train_config.json").read_text())["policy"] == str(flying_policy_run)
+    assert main(base + ["--out", str(tmp_path / "bad"), "--policy", str(tmp_path / "nowhere")]) == 2
+    assert "does not exist" in capsys.readouterr().err and not (tmp_path / "bad").exists()
