@@ -312,7 +312,7 @@ def run_oracle(cfg: OracleConfig, ctx: DistContext | None = None, progress: bool
                  precision_resolved=precision)
     ctx.barrier()
     cache = FeatureCache(loc, ds, ctx.device, precision=precision)
-    oracle = _driver(cfg, loc.state_dim, ds.num_views)
+    oracle = _driver(cfg, loc.state_dim, ds.num_views, ctx.device)
     n_chunks = -(-len(eset.specs) // cfg.chunk)
     chunk_dir = out / "chunks"
     mine = range(ctx.rank, n_chunks, ctx.world_size)
@@ -334,11 +334,11 @@ def run_oracle(cfg: OracleConfig, ctx: DistContext | None = None, progress: bool
     return read_json(out / META_FILE)["summary"]
 
 
-def _driver(cfg: OracleConfig, state_dim: int, num_views: int):
+def _driver(cfg: OracleConfig, state_dim: int, num_views: int, device):
     """The oracle (SPEC §7), or with ``cfg.policy`` that policy labelled by the oracle's look-ahead."""
     if not cfg.policy:
         return OraclePolicy(cfg.stop_iou, cfg.min_gain)
-    policy, _ = load_trained_policy(cfg.policy)
+    policy, _ = load_trained_policy(cfg.policy, device=device)
     if (policy.cfg.state_dim, policy.cfg.num_views) != (state_dim, num_views):
         raise UserError(f"the policy reads {policy.cfg.state_dim} state features over {policy.cfg.num_views} views; "
                         f"this localizer and dataset give {state_dim} over {num_views}", Path(cfg.policy))
