@@ -414,13 +414,16 @@ def run_demo(out: str | Path, preset: str = "demo", seed: int = 0, workers: int 
     return rows, ws.log
 
 
-def train_demo_stages(ws: Workspace) -> None:
-    """Every training stage of the demo (the encoder comes with the base when it uses one)."""
+def train_demo_stages(ws: Workspace) -> str:
+    """Every training stage of the demo (the encoder comes with the base when it uses one);
+    returns GRPO's run name."""
     ws.localizer("base", "single")
     active = ws.agent_localizer_run()
     ws.oracle("oracle", active)
     ws.sft_on_visited("sft", active)
-    ws.grpo(f"grpo-lam{DEMO_LAMBDA}", "sft", active, lam=DEMO_LAMBDA)
+    name = f"grpo-lam{DEMO_LAMBDA}"
+    ws.grpo(name, "sft", active, lam=DEMO_LAMBDA)
+    return name
 
 
 def format_table(rows: list[dict]) -> str:

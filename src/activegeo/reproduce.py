@@ -14,7 +14,7 @@ from collections.abc import Callable
 from importlib import resources
 from pathlib import Path
 
-from activegeo.pipeline import DEMO_LAMBDA, Workspace
+from activegeo.pipeline import DEMO_LAMBDA, Workspace, train_demo_stages
 from activegeo.train.localizer import preset
 from activegeo.utils.errors import UserError
 from activegeo.utils.io import atomic_write_json, atomic_write_text, read_json
@@ -73,16 +73,10 @@ class Tables:
         self.ws = ws
 
     # --- shared runs -------------------------------------------------------------------
-    def core(self, grpo_lam: float = DEMO_LAMBDA) -> str:
-        ws = self.ws
-        ws.build_data()
-        ws.localizer("base", "single")
-        active = ws.agent_localizer_run()
-        ws.oracle("oracle", active)
-        ws.sft_on_visited("sft", active)
-        name = f"grpo-lam{grpo_lam}"
-        ws.grpo(name, "sft", active, lam=grpo_lam)
-        return name
+    def core(self) -> str:
+        """The demo's data and training runs; returns GRPO's run name."""
+        self.ws.build_data()
+        return train_demo_stages(self.ws)
 
     def fixed_rows(self, localizer: str, split: str = "test", prompt: str = "P+B+L") -> list[dict]:
         rows = []
