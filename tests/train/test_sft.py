@@ -19,12 +19,17 @@ from activegeo.models.checkpoint import latest_checkpoint, load_trained_localize
 from activegeo.models.feature_cache import FeatureCache
 from activegeo.policy.checkpoint import load_trained_policy
 from activegeo.train.common import DistContext
-from activegeo.train.oracle import Trajectories, load_trajectories, run_oracle, select_episodes
+from activegeo.train.oracle import (
+    Trajectories,
+    join_trajectories,
+    load_trajectories,
+    run_oracle,
+    select_episodes,
+)
 from activegeo.train.oracle import preset as oracle_preset
 from activegeo.train.sft import (
     best_entry,
     closed_loop,
-    join_trajectories,
     preset,
     stop_balance_weight,
     train_sft,

@@ -290,6 +290,19 @@ def _merge(chunks: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
     return {k: torch.cat([c[k] for c in chunks if k in c]) for k in sorted(keys)}
 
 
+def join_trajectories(first: Trajectories, second: Trajectories, where: Path) -> Trajectories:
+    """The decisions of both (episode rows of ``second`` after those of ``first``); ``first``'s
+    meta.  Both must carry view gains."""
+    a, b = first.tensors, second.tensors
+    if "view_gain" not in b or "view_gain" not in a:
+        raise UserError("trajectories without view gains cannot be joined", where)
+    if a["observed"].shape[1] != b["observed"].shape[1] or a["views"].shape[1] != b["views"].shape[1]:
+        raise UserError(f"these trajectories have {b['observed'].shape[1]} viewpoints and {b['views'].shape[1]} "
+                        f"observations at most, the oracle's {a['observed'].shape[1]} and {a['views'].shape[1]}", where)
+    shifted = {**b, "decision_episode": b["decision_episode"] + a["episode_id"].shape[0]}
+    return Trajectories(_merge([a, shifted]), first.meta)
+
+
 # --- the run -----------------------------------------------------------------------------
 def run_oracle(cfg: OracleConfig, ctx: DistContext | None = None, progress: bool = True) -> dict:
     """Write (or finish) the oracle trajectories of ``cfg``; returns the summary dict."""

@@ -50,7 +50,7 @@ from activegeo.train.common import (
     warmup_cosine,
 )
 from activegeo.train.oracle import (
-    Trajectories,
+    join_trajectories,
     load_trajectories,
     localizer_identity,
     select_episodes,
@@ -228,19 +228,6 @@ def _epoch_rows(n_total: int, seed: int, epoch: int, ctx: DistContext) -> torch.
     if per_rank == 0:
         raise UserError(f"{n_total} oracle decisions cannot be shared by {ctx.world_size} processes")
     return perm[ctx.rank::ctx.world_size][:per_rank]
-
-
-def join_trajectories(first: Trajectories, second: Trajectories, where: Path) -> Trajectories:
-    """The decisions of both (episode rows of ``second`` after those of ``first``); ``first``'s
-    meta.  Both must carry view gains."""
-    a, b = first.tensors, second.tensors
-    if "view_gain" not in b or "view_gain" not in a:
-        raise UserError("trajectories without view gains cannot be joined", where)
-    if a["observed"].shape[1] != b["observed"].shape[1] or a["views"].shape[1] != b["views"].shape[1]:
-        raise UserError(f"these trajectories have {b['observed'].shape[1]} viewpoints and {b['views'].shape[1]} "
-                        f"observations at most, the oracle's {a['observed'].shape[1]} and {a['views'].shape[1]}", where)
-    shifted = {**b, "decision_episode": b["decision_episode"] + a["episode_id"].shape[0]}
-    return Trajectories({k: torch.cat([a[k], shifted[k]]) for k in a}, first.meta)
 
 
 VIEW_TARGETS = ("oracle", "gain")
