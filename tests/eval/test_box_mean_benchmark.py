@@ -41,3 +41,25 @@ def test_the_script_prints_each_threshold_against_the_last_box(tmp_path):
     assert row[:3] == [tmp_path.name, "2.00", f"{(90 / 110 + 1) / 2:.4f}"]
     assert row[3:5] == ["1.0000", f"{1 - (90 / 110 + 1) / 2:+.4f}"]  # both episodes exact with the mean
     assert row[7] == f"{(90 / 110 + 1) / 2:.4f}" and float(row[8]) == 0  # at 0.7 the first box of "a" stays out
+
+
+LOOK_ALIKE_LAST = {"scene": "c", "views": [1, 2], "boxes": [[0, 0, 10, 10], [50, 50, 60, 60]],
+                   "gt_box": [0, 0, 10, 10], "ious": [1.0, 0.0]}
+
+
+def test_the_truth_anchor_gathers_around_the_decode_nearest_the_ground_truth(box_mean):
+    # the latest decode is on a look-alike: anchored there the answer misses; the ground truth's pick is the first
+    np.testing.assert_allclose(box_mean.score([LOOK_ALIKE_LAST], 0.3), [0.0])
+    np.testing.assert_allclose(box_mean.score([LOOK_ALIKE_LAST], 0.3, truth_anchor=True), [1.0])
+    # where the latest is already the nearest, the two anchors give the same mean
+    np.testing.assert_allclose(box_mean.score(RECORDS, 0.3, truth_anchor=True), box_mean.score(RECORDS, 0.3))
+
+
+def test_the_script_adds_a_truth_anchor_row_per_run(tmp_path):
+    (tmp_path / "episodes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in [*RECORDS, LOOK_ALIKE_LAST]))
+    out = run_benchmark("box_mean.py", "--runs", tmp_path, "--overlap", "0.3", "--truth-anchor").stdout.splitlines()
+    latest, anchored = out[1].split(), out[2].split()
+    assert latest[0] == tmp_path.name and anchored[0] == tmp_path.name + ":gt-anchor"
+    assert latest[3] == f"{2 / 3:.4f}" and anchored[3] == "1.0000"  # "c" answers the look-alike unless anchored
+    assert latest[2] == anchored[2] == f"{(90 / 110 + 1 + 0) / 3:.4f}"  # the latest decode alone, both rows
+    assert anchored[4] == f"{1 - (90 / 110 + 1 + 0) / 3:+.4f}"  # paired against it
