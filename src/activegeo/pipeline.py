@@ -88,7 +88,7 @@ def run_in_fresh_process(fn: Callable, *args, **kwargs):
     machine): a stage-1 step took 0.20-0.22 s in the process that had just trained the
     encoder and the base, 0.15-0.16 s in a fresh one, and the evaluations after them ran ~12%
     slower; not from garbage collection, memory held, a fragmented heap or the progress bars
-    (each measured, README "Time").  A fresh process costs a second or two to start and
+    (each measured, docs/experiments.md, "Time").  A fresh process costs a second or two to start and
     reads its own images (from the dataset's pixel store where it has one): its counts join
     this process's (``DECODED.misses`` / ``from_disk`` / ``hits``, what the demo's
     ``summary.json`` reports)."""

@@ -46,7 +46,7 @@ from activegeo.utils.errors import UserError
 
 VIEW_TRACKS_WEIGHT = 0.25
 """The view tracks' weight of the demo, ``reproduce`` and :class:`~activegeo.agent.Agent`: on
-seed 0's val episodes 0.15 and 0.25 gain the most, 0.35 less (wrong matches weigh more; README)."""
+seed 0's val episodes 0.15 and 0.25 gain the most, 0.35 less (wrong matches weigh more; docs/experiments.md)."""
 
 
 @dataclass(frozen=True)
@@ -67,7 +67,7 @@ class PosePrior:
     view's ray by up to half the object (2.5-7.5 m, 0.02-0.07 widths at 110 m)."""
     track_band_sigma: float = 0.02
     """The band's width for the view tracks' match (:class:`ViewTracks`), image widths: chosen
-    on val among 0.015-0.025 (README)."""
+    on val among 0.015-0.025 (docs/experiments.md)."""
     pose_noise_deg: float = 0.0
     """Standard deviation of each ray's yaw and pitch error, degrees (0 = exact poses)."""
 

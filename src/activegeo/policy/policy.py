@@ -244,7 +244,7 @@ def sft_loss(
     learns to stop where the view head's own expected gain of its best view, ``view_tau * max
     logit`` (detached), is at most ``stop_cost``, the price of a view.  The oracle stops on the
     best of ~50 *realized* look-ahead gains and on the ground-truth IoU, which the state hardly
-    shows (README "The policy's heads"); the expected gain is a function of the state by construction.
+    shows (docs/experiments.md, "The policy's heads"); the expected gain is a function of the state by construction.
     """
     stop_logit, view = policy.logits(state, observed, available, initial)
     if stop_cost is not None:

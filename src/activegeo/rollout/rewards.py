@@ -16,7 +16,7 @@ for ``u_t^max`` and ``rho_t`` for ``rho_t^min``.  The agent answers with its las
 over a trajectory that reward telescopes to ``u_T - u_1 - sum(cost)``, exactly what the
 evaluation scores.  SPEC's best-so-far baseline makes every view after a lucky one pay for
 that luck: on seed 0's demo, random 1-4 views with 3 Continues sum to -0.071 before any cost
-while their final IoU gains +0.009 (README).
+while their final IoU gains +0.009 (docs/experiments.md).
 
 ``cost_t = lam + lam_move * angle(v_t, v_{t+1})``, the angle flown around the scene centre
 in **degrees** (``ViewpointGrid.angle_between_deg``); ``lam_move = 0`` is the paper's flat

@@ -143,7 +143,7 @@ class GRPOConfig:
 
 
 # demo (ours): one scale per rollout batch and lr 1e-4, chosen on val over the three seeds by the
-# mean over lam = 0 / 0.01 / 0.1 of the selected checkpoint's val return minus SFT's (README,
+# mean over lam = 0 / 0.01 / 0.1 of the selected checkpoint's val return minus SFT's (docs/experiments.md,
 # "GRPO's advantage scale").  With each group's std (SPEC, the paper's lr 1e-5) 60 iterations
 # barely move the SFT policy (1.67-1.88 val views left at lam = 0.1); at lr 1e-4 they shed every second
 # view at lam = 0.01 as at 0.1 (1.04 / 1.32 / 1.11 val views), the group std being blind to the price

@@ -144,8 +144,8 @@ class LocalizerTrainConfig:
 # the re-identification auxiliary's answer: the target's cell in a view that shows this much of it
 REID_MIN_VISIBILITY = 0.15
 
-# presets: the demo ones are the demo's schedule (32-36 min in all on 2 CPU cores, README; stage 1
-# at 3,000 steps: at 1,500 it had not converged); "baseline" is stage single of a passive
+# presets: the demo ones are the demo's schedule (19-37 min in all on 2 CPU cores, docs/experiments.md, "Time";
+# stage 1 at 3,000 steps: at 1,500 it had not converged); "baseline" is stage single of a passive
 # baseline (Table 1(a)), shorter than MoPT's for CPU time
 _TINY_MODEL = {"d": 32, "ffn": 64, "num_queries": 4, "decoder_layers": 1, "cnn_widths": [8, 16, 32]}
 _DEMO = {

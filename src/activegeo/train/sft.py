@@ -137,7 +137,7 @@ class SFTConfig:
 
 
 PRESETS: dict[str, SFTConfig] = {
-    # tiny and demo (ours, README "The policy's heads"): the view head learns every view's expected
+    # tiny and demo (ours, docs/experiments.md, "The policy's heads"): the view head learns every view's expected
     # gain in the initial view's frame and the stop head stops where the best one is below the
     # oracle's min gain; paper: SPEC §8, BCE on the oracle's Stop and CE on its pick, per viewpoint id
     "tiny": SFTConfig(epochs=3, batch_size=32, lr=3e-3, warmup=2, hidden=32, history_dim=8, val_max_episodes=16,

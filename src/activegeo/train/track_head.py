@@ -53,7 +53,7 @@ from activegeo.utils.io import atomic_write_json
 from activegeo.utils.precision import autocast, resolve_precision
 
 METRICS_FILE = "metrics.json"
-# the best of 0.3 / 0.5 / 0.7 for fixed 2 and 4 views on every demo seed's val (README, "The answer")
+# the best of 0.3 / 0.5 / 0.7 for fixed 2 and 4 views on every demo seed's val (docs/experiments.md, "The same-object answer")
 ANSWER_OVERLAP = 0.3
 
 
