@@ -104,6 +104,34 @@ def test_reproduce_a_table_reuses_the_demo_runs(demo_dir, capsys):
     assert ": running" not in capsys.readouterr().out  # every run and evaluation was reused
 
 
+def test_the_seeds_table_gives_each_row_per_seed_and_paired_differences_by_hand(demo_dir):
+    from activegeo.seeds import PAIRS, write_seeds_table
+
+    path = write_seeds_table(demo_dir, "tiny", seeds=(0, 1), workers=1, progress=False)
+    table = json.loads(path.with_suffix(".json").read_text())
+    demo = {(r["split"], r["label"]): r["miou"] for r in json.loads((demo_dir / "summary.json").read_text())["rows"]}
+    assert table["seeds"] == [0, 1] and len(table["rows"]) == len(demo)
+    for row in table["rows"]:
+        a, b = row["seeds"]
+        assert a == demo[(row["split"], row["label"])]  # seed 0 is the demo's own run
+        assert row["miou_mean"] == pytest.approx((a + b) / 2)
+        assert row["miou_sd"] == pytest.approx(abs(a - b) / 2**0.5)  # the sample sd of two
+
+    def final_ious(root, name):
+        return {r["episode"]: r["final_iou"] for r in map(json.loads, (root / "eval" / name / "episodes.jsonl").open())}
+
+    seed1 = demo_dir / "seeds" / "seed1"
+    sft, random = final_ious(seed1, "test-PBL-sft"), final_ious(seed1, "test-PBL-random")
+    by_hand = sum(sft[e] - random[e] for e in sft) / len(sft)
+    found = {(p["seed"], p["split"], p["a"], p["b"]): p for p in table["paired"]}
+    assert found[(1, "test", "SFT", "random 1-4 views")]["diff"] == pytest.approx(by_hand)
+    assert {(a, b) for _, split, a, b in found if split == "test"} == set(PAIRS)
+    for m in table["paired_mean"]:
+        diffs = [found[(s, m["split"], m["a"], m["b"])]["diff"] for s in (0, 1)]
+        assert m["diffs"] == diffs and m["mean"] == pytest.approx(sum(diffs) / 2)
+    assert "| test | SFT+GRPO (λ=0.01) | fixed 2 views |" in path.read_text()
+
+
 def test_reproduce_table_1a_trains_and_evaluates_the_four_baselines(demo_dir):
     assert main(["reproduce", "--table", "1a", "--preset", "tiny", "--out", str(demo_dir), "--no-progress"]) == 0
     text = (demo_dir / "tables" / "1a.md").read_text()

@@ -4,10 +4,12 @@ Seed s trains every stage again (encoder, base, multi-view, oracle, SFT, GRPO) o
 data (the first seed's), in ``OUT`` for the first seed and ``OUT/seeds/seed<s>`` for the
 others, and evaluates on the same episodes.  Per row: the mIoU per seed, their mean and sd;
 per seed, paired differences of rows that share episodes (fixed 2 views vs the multi-view
-model at 1 view, SFT vs passive, ...) with scene-clustered 95% intervals.
+model at 1 view, SFT vs passive, the policies vs random 1-4 and fixed 2 views, ...) with
+scene-clustered 95% intervals, and each difference's mean over the seeds.
 
 Output: ``OUT/tables/seeds.json`` ``{"rows": [{split, prompt, label, seeds, miou_mean,
-miou_sd, avg_views_mean, ...}], "paired": [...]}`` and ``OUT/tables/seeds.md``.
+miou_sd, avg_views_mean, ...}], "paired": [{seed, split, a, b, diff, lo, hi, ...}],
+"paired_mean": [{split, a, b, diffs (one per seed), mean}]}`` and ``OUT/tables/seeds.md``.
 """
 
 from __future__ import annotations
@@ -21,11 +23,16 @@ from activegeo.pipeline import Workspace, demo_evaluations, train_demo_stages
 from activegeo.utils.io import atomic_write_json, atomic_write_text, read_jsonl
 
 DEFAULT_SEEDS = (0, 1, 2)
-# (row a, row b): a - b on the same episodes; labels as the demo's table names them
+# (row a, row b): a - b on the same episodes; labels as the demo's table names them.  The
+# policies against random 1-4 and fixed 2 views are the goals' "above them at fewer views".
 PAIRS = (("fixed 2 views", "multi-view localizer, 1 view"),
          ("multi-view localizer, 1 view", "passive (MoPT, 1 view)"),
          ("SFT", "passive (MoPT, 1 view)"),
          ("SFT+GRPO (λ=0.01)", "SFT"),
+         ("SFT", "random 1-4 views"),
+         ("SFT", "fixed 2 views"),
+         ("SFT+GRPO (λ=0.01)", "random 1-4 views"),
+         ("SFT+GRPO (λ=0.01)", "fixed 2 views"),
          ("greedy oracle (uses GT)", "passive (MoPT, 1 view)"))
 
 
@@ -79,10 +86,22 @@ def seeds_table(out: str | Path, preset: str = "demo", seeds=DEFAULT_SEEDS, work
                 d = paired_difference([ia[e][1] for e in common], [ib[e][1] for e in common],
                                       [ia[e][0] for e in common])
                 paired.append({"seed": seed, "split": split, "a": a, "b": b, "episodes": len(common), **d})
-    return _markdown(rows, paired, seeds), {"seeds": list(seeds), "rows": rows, "paired": paired}
+    means = paired_means(paired, seeds)
+    return _markdown(rows, paired, means, seeds), {"seeds": list(seeds), "rows": rows, "paired": paired,
+                                                   "paired_mean": means}
 
 
-def _markdown(rows: list[dict], paired: list[dict], seeds) -> str:
+def paired_means(paired: list[dict], seeds) -> list[dict]:
+    """Per (split, a, b) of ``paired``: each seed's a − b (None where that seed lacks the pair)
+    and their mean over the seeds that have it."""
+    groups: dict[tuple[str, str, str], dict[int, float]] = {}
+    for p in paired:
+        groups.setdefault((p["split"], p["a"], p["b"]), {})[p["seed"]] = p["diff"]
+    return [{"split": split, "a": a, "b": b, "diffs": [by.get(s) for s in seeds],
+             "mean": float(np.mean(list(by.values())))} for (split, a, b), by in groups.items()]
+
+
+def _markdown(rows: list[dict], paired: list[dict], means: list[dict], seeds) -> str:
     head = " | ".join(f"seed {s}" for s in seeds)
     lines = [f"| split | prompt | method | mIoU mean ± sd | {head} | Acc@.50 | Avg. Views |",
              "|---|---|---|---|" + "---|" * len(seeds) + "---|---|"]
@@ -95,6 +114,11 @@ def _markdown(rows: list[dict], paired: list[dict], seeds) -> str:
     for p in paired:
         lines.append(f"| {p['seed']} | {p['split']} | {p['a']} | {p['b']} | {p['diff']:+.3f} | "
                      f"[{p['lo']:+.3f}, {p['hi']:+.3f}] |")
+    lines += ["", "The same differences, seed by seed, and their mean over the seeds:", "",
+              f"| split | a | b | {head} | mean |", "|---|---|---|" + "---|" * len(seeds) + "---|"]
+    for m in means:
+        cells = " | ".join("—" if d is None else f"{d:+.3f}" for d in m["diffs"])
+        lines.append(f"| {m['split']} | {m['a']} | {m['b']} | {cells} | {m['mean']:+.3f} |")
     return "\n".join(lines)
 
 
