@@ -22,7 +22,7 @@ def _add_localizer(sub) -> None:
         "localizer",
         help="train the single-view MoPT base or the multi-view ActiveMoPT localizer",
         description="Train a localizer. Runs as plain python or under torchrun (DDP). "
-        "The demo schedules take about 10 (single) and 9 (multiview) minutes on 2 CPU cores (docs/experiments.md, Time).",
+        "The demo schedules take about 5 (single) and 4 (multiview) minutes on 2 CPU cores in a quiet hour (docs/experiments.md, Time).",
     )
     _add_common(p)
     add_config_flags(p, LocalizerTrainConfig, [c for stages in PRESETS.values() for c in stages.values()],
