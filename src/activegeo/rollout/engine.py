@@ -43,6 +43,7 @@ from activegeo.rollout.records import (
     Policy,
     Privileged,
     StepContext,
+    as_decision,
     new_record,
 )
 from activegeo.utils.precision import autocast, to_fp32
@@ -334,8 +335,7 @@ class EpisodeBatch:
 
     def apply(self, rows: torch.Tensor, decision: torch.Tensor | Decision) -> None:
         """Record the decisions for ``rows``; Stop ends an episode, a view id observes it."""
-        if not isinstance(decision, Decision):
-            decision = Decision(decision)
+        decision = as_decision(decision)
         actions = decision.actions.to(rows.device).long()
         if actions.shape != rows.shape:
             raise ValueError(f"policy returned {tuple(actions.shape)} actions for {len(rows)} episodes")

@@ -26,6 +26,7 @@ from activegeo.rollout.engine import (
     StepContext,
     prior_rows,
 )
+from activegeo.rollout.records import as_decision
 from activegeo.utils.seeding import derive_seed
 
 FIXED_K_SEED = 0
@@ -222,9 +223,7 @@ class OracleLabelledPolicy:
 
     def decide(self, ctx: StepContext) -> Decision:
         gains = lookahead_gains(ctx, ctx.available & ~ctx.observed)
-        actions = self.actor.decide(ctx)
-        actions = actions.actions if isinstance(actions, Decision) else actions
-        return Decision(actions, view_gain=gains)
+        return Decision(as_decision(self.actor.decide(ctx)).actions, view_gain=gains)
 
 
 def initial_views(ctx: StepContext) -> torch.Tensor:

@@ -41,6 +41,11 @@ class Decision(NamedTuple):
     minus the current IoU), NaN where it scored none; kept in the records."""
 
 
+def as_decision(out: torch.Tensor | Decision) -> Decision:
+    """What ``policy.decide`` returned, as a :class:`Decision` (a bare tensor is its actions)."""
+    return out if isinstance(out, Decision) else Decision(out)
+
+
 @dataclass
 class Privileged:
     """Ground-truth access for reference policies only (the oracle)."""

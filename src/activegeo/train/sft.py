@@ -274,7 +274,9 @@ def train_sft(cfg: SFTConfig, ctx: DistContext | None = None, progress: bool = T
     for trajectories, folder in sources:
         if trajectories.meta.get("localizer_sha256") != localizer_identity(cfg.localizer):
             raise UserError("the oracle trajectories were made with another localizer", folder)
-    data = sources[0][0] if not cfg.visited else join_trajectories(sources[0][0], *sources[1])
+    data = sources[0][0]
+    if cfg.visited:  # DAgger's states join the oracle's
+        data = join_trajectories(data, *sources[1])
     loc, tok, _ = load_trained_localizer(cfg.localizer, device=ctx.device)
     t = {k: v.to(ctx.device) for k, v in data.tensors.items()}
     val = GeoDataset(cfg.data, "val")
